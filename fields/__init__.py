@@ -1,0 +1,1 @@
+"""tifusion.fields"""

@@ -1,0 +1,40 @@
+"""Shared test set-up: one Taichi runtime per test module (kernels compile once per module).
+
+``--arch cpu|cuda|auto`` picks the backend (default cpu). Containers are built inside
+fixtures, never at import, so each module's ``ti.reset()`` leaves nothing dangling.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import pytest
+import taichi as ti
+
+import tifusion
+
+# Named tolerances: every comparison in the tests states one of these.
+TOL_F32 = 5e-5      # float32 kernels against float64 references, metres / unitless
+TOL_F64 = 1e-9      # float64 against float64
+TOL_LBS = 1e-5      # posed vertices against the float64 numpy LBS, metres (the issue's bound)
+
+SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
+
+
+def pytest_addoption(parser):
+    parser.addoption("--arch", action="store", default="cpu", choices=["cpu", "cuda", "auto"],
+                     help="Taichi backend for the tests (default: cpu)")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def taichi_runtime(request):
+    """Start Taichi for the module's tests, reset it afterwards."""
+    arch = request.config.getoption("--arch")
+    tifusion.init(arch=arch, debug=False)
+    yield arch
+    ti.reset()
+
+
+@pytest.fixture(scope="session")
+def rng_seed():
+    return 20261213

@@ -1,0 +1,111 @@
+"""LBS kernels and their Jacobians against independent float64 numpy references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import taichi as ti
+
+from body_reference import fd_jacobian, np_lbs, random_model
+from conftest import TOL_F32, TOL_LBS
+from tifusion import SMPLModel
+
+TOL_JAC = 1e-5   # float32 analytic Jacobian vs float64 central differences, relative to max(1, |J|)
+
+
+@pytest.fixture(scope="module")
+def random_data():
+    return random_model(seed=3)
+
+
+@pytest.fixture(scope="module")
+def random_smpl(random_data):
+    return SMPLModel(random_data)
+
+
+def _random_params(model, rng, pose_scale=0.6, beta_scale=1.5):
+    return (rng.normal(0, beta_scale, model.num_betas),
+            rng.normal(0, pose_scale, 3 * model.num_joints),
+            rng.normal(0, 0.5, 3))
+
+
+def test_lbs_matches_numpy_random_model(random_smpl, random_data):
+    assert random_smpl.num_joints != 24 and random_data.posedirs is not None
+    rng = np.random.default_rng(11)
+    for trial in range(4):
+        betas, pose, trans = _random_params(random_smpl, rng)
+        out = random_smpl.forward(betas, pose, trans)
+        ref = np_lbs(random_data, betas, pose, trans)
+        assert out.vertices.dtype == np.float32 and out.vertices.shape == (random_smpl.num_vertices, 3)
+        assert np.abs(out.vertices - ref["vertices"]).max() <= TOL_LBS
+        assert np.abs(out.joints - ref["joints"]).max() <= TOL_LBS
+        assert np.abs(out.transforms - ref["transforms"]).max() <= TOL_LBS
+        assert np.abs(out.v_shaped - ref["v_shaped"]).max() <= TOL_LBS
+        assert np.abs(out.v_rest_posed - ref["v_rest_posed"]).max() <= TOL_LBS
+        # normals: compare where the reference normal is well defined
+        good = np.linalg.norm(ref["normals"], axis=1) > 0.5
+        assert np.abs(out.normals[good] - ref["normals"][good]).max() <= 1e-3
+
+
+def test_lbs_small_angles_and_zero_pose(random_smpl, random_data):
+    rng = np.random.default_rng(5)
+    for scale in (0.0, 1e-4, 1e-2, 0.04, 0.06):
+        pose = rng.normal(0, 1, 3 * random_smpl.num_joints) * scale
+        out = random_smpl.forward(None, pose, None)
+        ref = np_lbs(random_data, None, pose, np.zeros(3))
+        assert np.abs(out.vertices - ref["vertices"]).max() <= TOL_LBS
+
+
+def test_transforms_reproduce_vertices(random_smpl, random_data):
+    rng = np.random.default_rng(8)
+    betas, pose, trans = _random_params(random_smpl, rng)
+    out = random_smpl.forward(betas, pose, trans)
+    W = random_data.weights.toarray()
+    T = np.einsum("nk,kab->nab", W, out.transforms.astype(np.float64))
+    v = np.einsum("nab,nb->na", T[:, :3, :3], out.v_rest_posed) + T[:, :3, 3]
+    assert np.abs(v - out.vertices).max() <= TOL_LBS
+
+
+@pytest.mark.parametrize("which", ["pose", "betas", "trans"])
+def test_jacobians_match_finite_differences(random_smpl, random_data, which):
+    rng = np.random.default_rng({"pose": 1, "betas": 2, "trans": 3}[which])
+    betas, pose, trans = _random_params(random_smpl, rng)
+    jac = random_smpl.jacobians(betas, pose, trans)
+    jv, jj = fd_jacobian(random_data, betas, pose, trans, which)
+    scale = max(1.0, np.abs(jv).max())
+    assert jac[which].shape == jv.shape
+    assert np.abs(jac[which] - jv).max() <= TOL_JAC * scale
+    assert np.abs(jac["joints_" + which] - jj).max() <= TOL_JAC * scale
+    assert np.abs(jv).max() > 1e-3  # the test exercises a non-trivial Jacobian
+
+
+def test_jacobian_at_zero_pose(random_smpl, random_data):
+    k = random_smpl.num_joints
+    jac = random_smpl.jacobians(None, np.zeros(3 * k), None)
+    jv, _ = fd_jacobian(random_data, np.zeros(random_smpl.num_betas), np.zeros(3 * k), np.zeros(3), "pose")
+    assert np.abs(jac["pose"] - jv).max() <= TOL_JAC
+
+
+def test_forward_rejects_bad_parameters(random_smpl):
+    k = random_smpl.num_joints
+    with pytest.raises(ValueError, match="pose"):
+        random_smpl.forward(None, np.zeros(3 * k + 1), None)
+    with pytest.raises(ValueError, match="betas"):
+        random_smpl.forward(np.zeros(random_smpl.num_betas + 1), None, None)
+    with pytest.raises(ValueError, match="NaN"):
+        random_smpl.forward(None, np.full(3 * k, np.nan), None)
+    out = random_smpl.forward(np.ones(2), None, None)  # fewer betas are padded with zeros
+    assert np.isfinite(out.vertices).all()
+
+
+def test_model_without_posedirs_and_single_joint():
+    data = random_model(seed=9, n=50, parents=(-1,), b=2, influences=1, posedirs=False)
+    model = SMPLModel(data)
+    rng = np.random.default_rng(0)
+    pose, betas, trans = rng.normal(0, 1, 3), rng.normal(0, 1, 2), rng.normal(0, 1, 3)
+    out = model.forward(betas, pose, trans)
+    ref = np_lbs(data, betas, pose, trans)
+    assert np.abs(out.vertices - ref["vertices"]).max() <= TOL_LBS
+    jac = model.jacobians(betas, pose, trans)
+    jv, _ = fd_jacobian(data, betas, pose, trans, "pose")
+    assert np.abs(jac["pose"] - jv).max() <= TOL_JAC * max(1.0, np.abs(jv).max())
