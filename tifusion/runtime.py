@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import logging
 
-import taichi as ti
-
 log = logging.getLogger("tifusion")
 
 _state = {"arch": None, "debug": False}
@@ -30,6 +28,8 @@ def init(arch: str = "auto", debug: bool = False, **kwargs) -> str:
     ``ti.init`` (for example ``device_memory_GB``). Calling it again re-initialises Taichi:
     every field built before is invalid afterwards.
     """
+    import taichi as ti  # imported here: `import tifusion` (and numpy-only CLI commands) stay Taichi-free
+
     if arch not in ("auto", "cuda", "cpu"):
         raise ValueError(f"tifusion.init: arch must be 'auto', 'cuda' or 'cpu', not {arch!r}")
     opts = dict(debug=debug, fast_math=not debug, default_fp=ti.f32, default_ip=ti.i32,

@@ -1,0 +1,198 @@
+"""The ``tifusion`` command line: ``tifusion <command> ...`` (also ``python -m tifusion``).
+
+Each top-level command is one function in :data:`COMMANDS` that adds its sub-parser and sets
+``func`` (the handler, called with the parsed namespace, returning an exit status). Adding a
+command (``synth``, ``reconstruct``, ``demo``, ...) means writing one more ``add_*_parser``
+function and listing it. Parser builders stay cheap: a handler that needs Taichi imports the
+pipeline inside the handler, so ``tifusion body ...`` and ``--help`` never start Taichi.
+
+Errors the user can fix (a missing file, a malformed model, bad arguments) print one line,
+``tifusion: error: <message>``, to stderr and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+PROG = "tifusion"
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """A mistake the user can fix; ``main`` prints it on one line and returns 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises UsageError instead of printing usage and exiting."""
+
+    def error(self, message):
+        raise UsageError(message)
+
+
+# ----------------------------------------------------------------------------------------------
+# tifusion body
+
+
+def body_summary(data) -> dict:
+    """A plain-dict description of a BodyModelData: sizes, sparsity, extent, joint tree."""
+    jr = sp.csr_matrix(data.J_regressor)
+    w = sp.csr_matrix(data.weights)
+    jr_row_nnz = np.diff(jr.indptr)
+    w_row_nnz = np.diff(w.indptr)
+    lo = data.v_template.min(axis=0)
+    hi = data.v_template.max(axis=0)
+    names = list(data.joint_names)
+    joints = [{"index": j, "name": names[j], "parent": int(p),
+               "parent_name": names[p] if p >= 0 else None}
+              for j, p in enumerate(data.parents.tolist())]
+    meta = data.meta or {}
+    licence = meta.get("licence", meta.get("license"))
+    return {
+        "source": str(data.source),
+        "num_vertices": data.num_vertices,
+        "num_faces": int(data.faces.shape[0]),
+        "num_joints": data.num_joints,
+        "num_betas": data.num_betas,
+        "pose_blendshapes": data.posedirs is not None,
+        "num_pose_features": 0 if data.posedirs is None else int(data.posedirs.shape[2]),
+        "joint_regressor": {"nnz": int(jr.nnz), "min_per_joint": int(jr_row_nnz.min()),
+                            "max_per_joint": int(jr_row_nnz.max())},
+        "skinning_weights": {"nnz": int(w.nnz), "max_influences": int(w_row_nnz.max()),
+                             "mean_influences": float(w_row_nnz.mean())},
+        "bbox_min_m": lo.tolist(),
+        "bbox_max_m": hi.tolist(),
+        "height_m": float(hi[1] - lo[1]),  # SMPL-format templates are y-up
+        "joints": joints,
+        "licence": None if licence is None else str(licence),
+        "meta": meta,
+    }
+
+
+def _format_summary(s: dict) -> str:
+    def vec(v):
+        return "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"
+
+    jr, w = s["joint_regressor"], s["skinning_weights"]
+    pose = (f"yes (P = {s['num_pose_features']})" if s["pose_blendshapes"] else "no")
+    lines = [
+        f"source:             {s['source']}",
+        f"vertices N:         {s['num_vertices']}",
+        f"faces F:            {s['num_faces']}",
+        f"joints K:           {s['num_joints']}",
+        f"shape components B: {s['num_betas']}",
+        f"pose blendshapes:   {pose}",
+        f"joint regressor:    {jr['nnz']} nonzeros, {jr['min_per_joint']}-{jr['max_per_joint']} per joint",
+        f"skinning weights:   {w['nnz']} nonzeros, at most {w['max_influences']} joints per vertex "
+        f"(mean {w['mean_influences']:.2f})",
+        f"template bbox (m):  {vec(s['bbox_min_m'])} .. {vec(s['bbox_max_m'])}",
+        f"template height:    {s['height_m']:.3f} m",
+    ]
+    if s["licence"]:
+        lines.append(f"licence:            {s['licence']}")
+    lines.append("joint tree (index name <- parent):")
+    width = max(len(j["name"]) for j in s["joints"])
+    for j in s["joints"]:
+        parent = "(root)" if j["parent"] < 0 else f"<- {j['parent']} {j['parent_name']}"
+        lines.append(f"  {j['index']:3d} {j['name']:<{width}}  {parent}")
+    return "\n".join(lines)
+
+
+def _cmd_body_info(args) -> int:
+    from .body.io import load_body
+
+    summary = body_summary(load_body(args.model))
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print(_format_summary(summary))
+    return 0
+
+
+def _cmd_body_export(args) -> int:
+    from .body.io import load_body, save_json, save_npz
+
+    out = Path(args.out)
+    fmt = args.format or ("json" if out.suffix.lower() == ".json" else "npz")
+    if args.compact and fmt != "npz":
+        raise UsageError("--compact applies to --format npz only")
+    data = load_body(args.model)
+    if fmt == "json":
+        save_json(data, out)
+    else:
+        save_npz(data, out, compact=args.compact)
+    layout = "json" if fmt == "json" else ("compact npz" if args.compact else "smplx npz")
+    print(f"wrote {out} ({layout}: N={data.num_vertices}, K={data.num_joints}, B={data.num_betas})")
+    return 0
+
+
+def add_body_parser(subparsers) -> None:
+    """``tifusion body info|export``: inspect and convert SMPL-format body model files."""
+    body = subparsers.add_parser("body", help="inspect and convert SMPL-format body models",
+                                 description="Inspect and convert SMPL-format body model files "
+                                             "(.pkl, .npz, .json).")
+    sub = body.add_subparsers(dest="body_command", metavar="{info,export}", required=True)
+
+    info = sub.add_parser("info", help="print a summary of a body model",
+                          description="Print sizes, sparsity, extent and the joint tree of a model.")
+    info.add_argument("model", nargs="?", default="builtin",
+                      help="model file (.pkl, .npz, .json) or 'builtin' (default)")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    info.set_defaults(func=_cmd_body_info)
+
+    export = sub.add_parser("export", help="write a body model as smplx-layout .npz or JSON",
+                            description="Write a body model in the smplx .npz layout (or JSON).")
+    export.add_argument("--out", required=True, help="output file")
+    export.add_argument("--model", default="builtin",
+                        help="model file (.pkl, .npz, .json) or 'builtin' (default)")
+    export.add_argument("--format", choices=("npz", "json"), default=None,
+                        help="output format (default: from the --out suffix, npz unless .json)")
+    export.add_argument("--compact", action="store_true",
+                        help="npz only: store the sparse matrices as CSR arrays (tifusion's layout)")
+    export.set_defaults(func=_cmd_body_export)
+
+
+# ----------------------------------------------------------------------------------------------
+# Entry point
+
+#: One ``add_parser(subparsers)`` function per top-level command, in help order.
+COMMANDS = [add_body_parser]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = _Parser(prog=PROG, description="Reconstruct a moving human from RGB-D video with "
+                                            "surfels, a deformation graph and an SMPL-format body.")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add_parser in COMMANDS:
+        add_parser(subparsers)
+    return parser
+
+
+def _error_message(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return f"{exc.filename}: {exc.strerror or exc}"
+    return str(exc)
+
+
+def main(argv=None) -> int:
+    """Run the command line; returns the exit status (0 ok, 2 for an error the user can fix)."""
+    from .body.data import ModelFormatError
+
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return int(args.func(args) or 0)
+    except SystemExit as exc:  # --help / --version
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else EXIT_USAGE)
+    except (UsageError, ModelFormatError, OSError) as exc:
+        message = " ".join(_error_message(exc).split())  # one line, whatever the message holds
+        print(f"{PROG}: error: {message}", file=sys.stderr)
+        return EXIT_USAGE
