@@ -109,3 +109,43 @@ def test_model_without_posedirs_and_single_joint():
     jac = model.jacobians(betas, pose, trans)
     jv, _ = fd_jacobian(data, betas, pose, trans, "pose")
     assert np.abs(jac["pose"] - jv).max() <= TOL_JAC * max(1.0, np.abs(jv).max())
+
+
+@pytest.fixture(scope="module")
+def builtin_smpl():
+    return SMPLModel.builtin()
+
+
+def test_lbs_matches_numpy_builtin(builtin_smpl):
+    data = builtin_smpl.data
+    assert builtin_smpl.num_joints == 31 and builtin_smpl.joint_names[0] == "Hips"
+    rng = np.random.default_rng(21)
+    for trial in range(3):
+        betas, pose, trans = _random_params(builtin_smpl, rng, pose_scale=0.4, beta_scale=1.0)
+        out = builtin_smpl.forward(betas, pose, trans)
+        ref = np_lbs(data, betas, pose, trans)
+        assert np.abs(out.vertices - ref["vertices"]).max() <= TOL_LBS
+        assert np.abs(out.joints - ref["joints"]).max() <= TOL_LBS
+
+
+def test_jacobians_builtin_subset(builtin_smpl):
+    """Pose/shape Jacobians of the built-in body: a few joints' columns and two betas vs FD."""
+    data = builtin_smpl.data
+    rng = np.random.default_rng(4)
+    betas, pose, trans = _random_params(builtin_smpl, rng, pose_scale=0.3, beta_scale=1.0)
+    jac = builtin_smpl.jacobians(betas, pose, trans)
+    h = 1e-6
+    cols = [0, 4, 3 * 7 + 2, 3 * 20 + 1, 3 * 30]  # root, a leg, the spine, an arm, the last joint
+    for c in cols:
+        pp, pm = pose.copy(), pose.copy()
+        pp[c] += h
+        pm[c] -= h
+        d = (np_lbs(data, betas, pp, trans)["vertices"] - np_lbs(data, betas, pm, trans)["vertices"]) / (2 * h)
+        assert np.abs(jac["pose"][:, :, c] - d).max() <= TOL_JAC * max(1.0, np.abs(d).max())
+    for b in (0, 3):
+        bp, bm = betas.copy(), betas.copy()
+        bp[b] += h
+        bm[b] -= h
+        d = (np_lbs(data, bp, pose, trans)["vertices"] - np_lbs(data, bm, pose, trans)["vertices"]) / (2 * h)
+        assert np.abs(jac["betas"][:, :, b] - d).max() <= TOL_JAC * max(1.0, np.abs(d).max())
+        assert np.abs(d).max() > 1e-3
