@@ -157,11 +157,84 @@ def add_body_parser(subparsers) -> None:
     export.set_defaults(func=_cmd_body_export)
 
 
+
+# ----------------------------------------------------------------------------------------------
+# tifusion synth
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--size must look like 640x480, got {text!r}") from None
+    return w, h
+
+
+def _cmd_synth(args) -> int:
+    from .synth.scene import SynthOptions
+
+    w, h = _parse_size(args.size)
+    betas = None
+    if args.betas:
+        try:
+            betas = [float(x) for x in args.betas.split(",")]
+        except ValueError:
+            raise UsageError(f"--betas must be comma-separated numbers, got {args.betas!r}") from None
+    if args.bvh and not Path(args.bvh).is_file():
+        raise FileNotFoundError(2, "No such file", args.bvh)
+    opts = SynthOptions(frames=args.frames, fps=args.fps, width=w, height=h, motion=args.motion,
+                        bvh=args.bvh, speed=args.speed, model=args.model, betas=betas,
+                        clothes=not args.no_clothes, object=not args.no_object,
+                        object_shape=args.object_shape, background=not args.no_background,
+                        noise=args.noise, seed=args.seed, keypoints=not args.no_keypoints,
+                        start_index=args.start_index)
+    try:
+        opts.validate()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    from . import init
+    from .synth.motions import MOTION_NAMES
+    from .synth.scene import generate
+
+    if not args.bvh and args.motion not in MOTION_NAMES:
+        raise UsageError(f"unknown motion {args.motion!r}; known: {', '.join(MOTION_NAMES)}")
+    init(args.arch)
+    out = generate(args.out, opts, overwrite=args.overwrite, progress=not args.quiet)
+    print(f"wrote {opts.frames} frames ({w}x{h}) to {out}")
+    return 0
+
+
+def add_synth_parser(subparsers) -> None:
+    p = subparsers.add_parser("synth", help="generate a synthetic RGB-D sequence with ground truth",
+                              description="Render an animated body (with a garment, a held object, a floor "
+                                          "and a wall) into a depth/colour sequence with ground truth.")
+    p.add_argument("out", help="output folder (tifusion layout)")
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--size", default="640x480", help="WxH in pixels (focal length scales with it)")
+    p.add_argument("--motion", default="wave", help="procedural motion (wave, turn, squat, arms, walk-in-place, rest)")
+    p.add_argument("--bvh", default=None, help="a BVH clip (CMU skeleton) retargeted onto the built-in body")
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--model", default="builtin", help="builtin or an SMPL-format model file")
+    p.add_argument("--betas", default=None, help="comma-separated shape coefficients (default: drawn from the seed)")
+    p.add_argument("--seed", type=int, default=0, help="same seed => byte-identical output")
+    p.add_argument("--noise", default="kinect", choices=["kinect", "none"])
+    p.add_argument("--no-clothes", action="store_true")
+    p.add_argument("--no-object", action="store_true")
+    p.add_argument("--object-shape", default="box", choices=["box", "cylinder"])
+    p.add_argument("--no-background", action="store_true")
+    p.add_argument("--no-keypoints", action="store_true")
+    p.add_argument("--start-index", type=int, default=0, help="index of the first frame's files")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier sequence in OUT")
+    p.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_synth)
+
 # ----------------------------------------------------------------------------------------------
 # Entry point
 
 #: One ``add_parser(subparsers)`` function per top-level command, in help order.
-COMMANDS = [add_body_parser]
+COMMANDS = [add_body_parser, add_synth_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -185,6 +258,8 @@ def _error_message(exc: BaseException) -> str:
 def main(argv=None) -> int:
     """Run the command line; returns the exit status (0 ok, 2 for an error the user can fix)."""
     from .body.data import ModelFormatError
+    from .io.errors import SequenceError
+    from .synth.bvh import BvhError
 
     parser = build_parser()
     try:
@@ -192,7 +267,7 @@ def main(argv=None) -> int:
         return int(args.func(args) or 0)
     except SystemExit as exc:  # --help / --version
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else EXIT_USAGE)
-    except (UsageError, ModelFormatError, OSError) as exc:
+    except (UsageError, ModelFormatError, SequenceError, BvhError, OSError) as exc:
         message = " ".join(_error_message(exc).split())  # one line, whatever the message holds
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
