@@ -355,7 +355,7 @@ class SyntheticScene:
         return pose, trans_c
 
 
-def make_motion_for(model, options: SynthOptions):
+def make_motion_for(model, options: SynthOptions, betas=None):
     """The Motion the options name: a BVH clip retargeted, or a procedural motion."""
     from tifusion.synth.motions import make_motion
 
@@ -363,7 +363,7 @@ def make_motion_for(model, options: SynthOptions):
         from tifusion.synth.bvh import load_bvh, retarget_bvh
 
         clip = load_bvh(options.bvh)
-        motion = retarget_bvh(clip, model, fps=options.fps / options.speed)
+        motion = retarget_bvh(clip, model, fps=options.fps / options.speed, betas=betas)
         motion = type(motion)(motion.name, options.fps, motion.poses, motion.trans, motion.joint_names)
         if motion.num_frames < options.frames:
             # hold the last pose: a clip shorter than the request still gives every frame
@@ -374,7 +374,7 @@ def make_motion_for(model, options: SynthOptions):
                                   motion.joint_names)
         return motion.slice(0, options.frames)
     return make_motion(options.motion, model, num_frames=options.frames, fps=options.fps,
-                       speed=options.speed, seed=options.seed)
+                       speed=options.speed, seed=options.seed, betas=betas)
 
 
 def _progress(i, n, t0, stream=sys.stderr):
@@ -408,7 +408,7 @@ def generate(out_dir, options: SynthOptions | None = None, *, model=None, overwr
     out_dir = Path(out_dir)
     model = model if model is not None else SMPLModel.from_name(o.model)
     scene = SyntheticScene(model, o)
-    motion = make_motion_for(model, o)
+    motion = make_motion_for(model, o, scene.betas)
     intr = o.intrinsics()
     writer = SequenceWriter(out_dir, intr, overwrite=overwrite, fsync=False)
     (out_dir / "label").mkdir(exist_ok=True)
