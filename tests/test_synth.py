@@ -153,6 +153,15 @@ def test_synth_cli_with_bvh_clip(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     seq = open_sequence(out)
     assert len(seq) == 3 and seq.gt()["motion"].item() != "wave"
+    # any SMPL-format file by --model (here the built-in body exported in the smplx layout)
+    model_npz = tmp_path / "model.npz"
+    assert subprocess.run([sys.executable, "-m", "tifusion", "body", "export", "--out", str(model_npz)],
+                          capture_output=True, timeout=120).returncode == 0
+    proc = subprocess.run([sys.executable, "-m", "tifusion", "synth", str(tmp_path / "m"), "--model", str(model_npz),
+                           "--frames", "1", "--size", "64x48", "--arch", "cpu", "--quiet", "--motion", "arms",
+                           "--camera-distance", "3.0"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert str(model_npz.resolve()) == str(np.asarray(open_sequence(tmp_path / "m").gt()["model"]).reshape(-1)[0])
     bad = subprocess.run([sys.executable, "-m", "tifusion", "synth", str(tmp_path / "x"), "--motion", "moonwalk",
                           "--frames", "1", "--arch", "cpu"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "moonwalk" in bad.stderr and "Traceback" not in bad.stderr

@@ -187,7 +187,9 @@ def _cmd_synth(args) -> int:
                         clothes=not args.no_clothes, object=not args.no_object,
                         object_shape=args.object_shape, background=not args.no_background,
                         noise=args.noise, seed=args.seed, keypoints=not args.no_keypoints,
-                        start_index=args.start_index)
+                        start_index=args.start_index, fx=args.fx, fy=args.fy,
+                        distance=args.camera_distance, camera_height=args.camera_height,
+                        pitch_deg=args.camera_pitch)
     try:
         opts.validate()
     except ValueError as exc:
@@ -225,6 +227,11 @@ def add_synth_parser(subparsers) -> None:
     p.add_argument("--no-background", action="store_true")
     p.add_argument("--no-keypoints", action="store_true")
     p.add_argument("--start-index", type=int, default=0, help="index of the first frame's files")
+    p.add_argument("--fx", type=float, default=525.0, help="focal length in pixels at 640x480 (scales with --size)")
+    p.add_argument("--fy", type=float, default=525.0)
+    p.add_argument("--camera-distance", type=float, default=2.6, help="camera to pelvis distance, metres")
+    p.add_argument("--camera-height", type=float, default=0.35, help="camera centre above the pelvis, metres")
+    p.add_argument("--camera-pitch", type=float, default=8.0, help="camera tilted down, degrees")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier sequence in OUT")
     p.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
     p.add_argument("--quiet", action="store_true", help="no progress bar")
