@@ -377,15 +377,19 @@ def make_motion_for(model, options: SynthOptions, betas=None):
                        speed=options.speed, seed=options.seed, betas=betas)
 
 
-def _progress(i, n, t0, stream=sys.stderr):
-    if stream is None:
-        return
+def _progress(i, n, t0, stream=None):
+    """A one-line progress bar on a terminal; on a pipe or log, a line every 10 % of the frames."""
+    stream = sys.stderr if stream is None else stream
     done = i + 1
     el = time.perf_counter() - t0
-    bar = "#" * int(30 * done / n)
-    stream.write(f"\rsynth [{bar:30s}] {done}/{n} frames, {el:.1f} s, {1e3 * el / done:.0f} ms/frame")
-    if done == n:
-        stream.write("\n")
+    text = f"synth {done}/{n} frames, {el:.1f} s, {1e3 * el / done:.0f} ms/frame"
+    if stream.isatty():
+        bar = "#" * int(30 * done / n)
+        stream.write(f"\rsynth [{bar:30s}] {done}/{n} frames, {el:.1f} s, {1e3 * el / done:.0f} ms/frame")
+        if done == n:
+            stream.write("\n")
+    elif done == n or done % max(1, n // 10) == 0:
+        stream.write(text + "\n")
     stream.flush()
 
 
