@@ -14,12 +14,16 @@ each (what a caller that reads the result at once sees). Inputs are random, neve
 import argparse
 import json
 import platform
-import statistics
+import pathlib
 import sys
 import time
 
 import numpy as np
+
 import scipy.sparse as sp
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))  # benchmarks/timing.py
+from timing import time_calls  # noqa: E402
 
 THESIS_MS = {"lbs": 1.05, "jacobian": 1.14, "knn": 8.18, "knn_appended": 0.33}
 TARGET_MS = {"lbs": 0.10, "jacobian": 0.2, "knn": 0.3, "knn_appended": 0.05}
@@ -55,26 +59,6 @@ def smpl_like_model(n=6890, parents=SMPL_PARENTS, b=10, influences=4, seed=0):
                          source="random-smpl-like").validate()
 
 
-def time_calls(fn, sync, inner, repeats, warmup=3):
-    """(throughput ms per call, latency ms per synced call), medians."""
-    for _ in range(warmup):
-        for _ in range(inner):
-            fn()
-        sync()
-    thr = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        sync()
-        thr.append((time.perf_counter() - t0) * 1e3 / inner)
-    lat = []
-    for _ in range(repeats * 4):
-        t0 = time.perf_counter()
-        fn()
-        sync()
-        lat.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(thr), statistics.median(lat)
 
 
 def surface_queries(vertices, faces, m, rng, offset=0.03):

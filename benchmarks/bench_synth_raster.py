@@ -22,11 +22,14 @@ The target is ≥ 200 frames/s (≤ 5 ms) for the "+ read-back" row on the CUDA 
 import argparse
 import json
 import platform
-import statistics
+import pathlib
 import sys
 import time
 
 import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))  # benchmarks/timing.py
+from timing import time_calls as _time_calls  # noqa: E402
 
 WIDTH, HEIGHT = 640, 480
 FX = FY = 525.0
@@ -35,25 +38,8 @@ TARGET_FPS = 200.0
 
 
 def time_calls(fn, sync, inner, repeats, warmup=3):
-    """(throughput ms per call, latency ms per synced call), medians."""
-    for _ in range(warmup):
-        for _ in range(inner):
-            fn()
-        sync()
-    thr = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        sync()
-        thr.append((time.perf_counter() - t0) * 1e3 / inner)
-    lat = []
-    for _ in range(repeats * 2):
-        t0 = time.perf_counter()
-        fn()
-        sync()
-        lat.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(thr), statistics.median(lat)
+    """(throughput ms, latency ms) medians; see ``benchmarks/timing.py``."""
+    return _time_calls(fn, sync, inner, repeats, warmup, latency_repeats=repeats * 2)
 
 
 def body_scene(model, rng):

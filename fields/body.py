@@ -158,7 +158,7 @@ class BodyModelFields:
 
     # -------------------------------------------------------------------------------------
     def _load(self, data, chain, chain_len):
-        n, k = self.num_vertices, self.num_joints
+        n = self.num_vertices
         f32 = np.float32
         self.v_template.from_numpy(data.v_template.astype(f32))
         sd = np.zeros((max(self.num_betas, 1), n, 3), f32)

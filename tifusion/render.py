@@ -50,7 +50,6 @@ import math
 import os
 import pathlib
 import tempfile
-import uuid
 import warnings
 import weakref
 from dataclasses import dataclass, field
@@ -732,18 +731,7 @@ def save_png(path, image) -> pathlib.Path:
     ok, encoded = cv2.imencode(".png", np.ascontiguousarray(img))
     if not ok:
         raise OSError(f"save_png: PNG encoding failed for {path}")
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(encoded.tobytes())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    from .io.atomic import atomic_write_bytes
+
+    atomic_write_bytes(path, encoded.tobytes(), fsync=True)
     return path

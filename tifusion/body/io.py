@@ -30,9 +30,7 @@ import copyreg
 import errno
 import importlib
 import json
-import os
 import pickle
-import secrets
 import zipfile
 import zlib
 from pathlib import Path
@@ -725,37 +723,7 @@ def _chumpy_value(src, key, node, depth: int) -> np.ndarray:
 
 
 def _atomic_write(path: Path, write, *, binary: bool) -> None:
-    """Call ``write(fh)`` on a temporary file beside ``path``, then move it over ``path``.
+    """Write through ``write(fh)`` atomically (``tifusion.io.atomic``): the old file stays on failure."""
+    from tifusion.io.atomic import atomic_write
 
-    ``os.replace`` within one directory is atomic, so readers see the old file or the new one,
-    never a partial one; on any failure the temporary file is removed and ``path`` is untouched.
-    The new file keeps the permissions of the one it replaces (a new one gets 0o666 less the
-    umask, as ``open`` would give it).
-    """
-    path = Path(path)
-    directory = path.parent
-    for _ in range(100):
-        tmp = directory / f".{path.name}.{secrets.token_hex(6)}.tmp"
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-            break
-        except FileExistsError:
-            continue
-    else:  # pragma: no cover - 100 collisions of 48 random bits
-        raise FileExistsError(errno.EEXIST, "could not create a temporary file", str(directory))
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        try:
-            os.chmod(tmp, path.stat().st_mode & 0o7777)
-        except FileNotFoundError:
-            pass
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write(path, write, binary=binary, fsync=True)

@@ -12,17 +12,17 @@ import os
 import secrets
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes"]
+__all__ = ["atomic_write", "atomic_write_bytes"]
 
 
-def atomic_write_bytes(path, data: bytes, *, fsync: bool = True) -> Path:
-    """Write ``data`` to ``path`` atomically and return the path.
+def atomic_write(path, write, *, binary: bool = True, fsync: bool = True) -> Path:
+    """Call ``write(fh)`` on a temporary file beside ``path``, then move it over ``path``.
 
     On any failure (including KeyboardInterrupt) the temporary file is removed and whatever was
     at ``path`` before is untouched. ``fsync=True`` flushes the data to the device before the
     rename, so the file also survives a power cut; without it a killed process still leaves no
     partial file. The new file keeps the permissions of the one it replaces (a new one gets
-    0o666 less the umask, as ``open`` would give it).
+    0o666 less the umask, as ``open`` would give it). ``binary=False`` opens it as UTF-8 text.
     """
     path = Path(path)
     directory = path.parent
@@ -36,8 +36,8 @@ def atomic_write_bytes(path, data: bytes, *, fsync: bool = True) -> Path:
     else:  # pragma: no cover - 100 collisions of 48 random bits
         raise FileExistsError(errno.EEXIST, "could not create a temporary file", str(directory))
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as fh:
+            write(fh)
             fh.flush()
             if fsync:
                 os.fsync(fh.fileno())
@@ -53,3 +53,8 @@ def atomic_write_bytes(path, data: bytes, *, fsync: bool = True) -> Path:
             pass
         raise
     return path
+
+
+def atomic_write_bytes(path, data: bytes, *, fsync: bool = True) -> Path:
+    """Write ``data`` to ``path`` atomically (see ``atomic_write``) and return the path."""
+    return atomic_write(path, lambda fh: fh.write(data), binary=True, fsync=fsync)
