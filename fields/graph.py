@@ -5,10 +5,10 @@ a rigid transform as a unit dual quaternion, its live position, its 8 nearest no
 and an on-body flag (ALGORITHM.md §1). SurfelWarp's numbers: node radius r_node = 2.5 cm,
 capacity 4096 nodes, edges no longer than 20 cm.
 
-Dual-quaternion layout. ``dq[k]`` is 8 floats, **(real xyzw, dual xyzw)**: components 0..3 the
-real (rotation) quaternion q_r = (x, y, z, w) with w the scalar part, components 4..7 the dual
-part q_d = (x, y, z, w) = ½ (t, 0) ⊗ q_r for a translation t. Identity: real (0, 0, 0, 1),
-dual 0 (``DQ_IDENTITY``). The DQ algebra itself lives in ``tifusion.solvers.dualquat``.
+Dual-quaternion layout. ``dq[k]`` is 8 floats, **(real wxyz, dual wxyz)**, the layout of
+``tifusion.solvers.dualquat`` (which holds the DQ algebra): components 0..3 the real (rotation)
+quaternion q_r = (w, x, y, z) with w the scalar part, components 4..7 the dual part
+q_d = ½ (0, t) ⊗ q_r for a translation t. Identity: real (1, 0, 0, 0), dual 0 (``DQ_IDENTITY``).
 
 Layout. Nodes are dense SoA arrays of ``capacity`` rows with a 0-D live count (a few thousand
 rows: a sparse SNode would only add a lookup). The node sampler's voxel grid is sparse:
@@ -34,8 +34,8 @@ NODE_RADIUS_M = 0.025
 # Graph edges kept per node (a compile-time size).
 NODE_NEIGHBOURS = 8
 
-# (real xyzw, dual xyzw) of the identity transform.
-DQ_IDENTITY = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
+# (real wxyz, dual wxyz) of the identity transform (the layout of solvers/dualquat.py).
+DQ_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
 
 # Voxel states of the sampler (an inactive voxel reads 0 = undecided).
 VOXEL_UNDECIDED = 0
@@ -78,7 +78,7 @@ class DeformationGraph:
         self.ref_pos = ti.Vector.field(3, ti.f32, shape=cap, layout=ti.Layout.SOA)
         #: (cap,) vec3 f32, metres: node position in the live frame (the warp's image of g_k).
         self.live_pos = ti.Vector.field(3, ti.f32, shape=cap, layout=ti.Layout.SOA)
-        #: (cap,) vec8 f32: unit dual quaternion, (real xyzw, dual xyzw); identity at sampling.
+        #: (cap,) vec8 f32: unit dual quaternion, (real wxyz, dual wxyz); identity at sampling.
         self.dq = ti.Vector.field(8, ti.f32, shape=cap, layout=ti.Layout.SOA)
         #: (cap,) ivec8 i32: the 8 nearest other nodes closer than the edge limit, nearest first,
         #: -1 padding.
@@ -143,7 +143,7 @@ class DeformationGraph:
 
     def to_numpy(self) -> dict:
         """The live nodes as numpy: ``ref_pos``/``live_pos`` (n,3) f32 m, ``dq`` (n,8) f32
-        (real xyzw, dual xyzw), ``neighbours`` (n,8) i32, ``on_body`` (n,) i32, ``count``,
+        (real wxyz, dual wxyz), ``neighbours`` (n,8) i32, ``on_body`` (n,) i32, ``count``,
         ``dropped``, ``node_radius`` (m)."""
         n = self.node_count()
         return {

@@ -31,7 +31,7 @@ them when the graph is empty: the first frame; only the uncovered ones afterward
 
 3. New nodes get the transform of the ``node_init`` hook (identity by default; SurfelWarp blends
    the warp of the existing nodes at the new node's position: pass an object with a ``@ti.func
-   node_dq(self, position)`` returning the (real xyzw, dual xyzw) vec8; it runs inside the
+   node_dq(self, position)`` returning the (real wxyz, dual wxyz) vec8; it runs inside the
    sampling kernel while the node index still holds the nodes from before the call). Their live
    position is their reference position, their on-body flag the source surfel's.
 
@@ -131,7 +131,7 @@ class IdentityNodeInit:
 
     @ti.func
     def node_dq(self, position):
-        """(real xyzw, dual xyzw) of the identity, whatever the position (metres)."""
+        """(real wxyz, dual wxyz) of the identity, whatever the position (metres)."""
         return ti.Vector(_DQ_IDENTITY, dt=ti.f32)
 
 
