@@ -238,10 +238,41 @@ def add_synth_parser(subparsers) -> None:
     p.set_defaults(func=_cmd_synth)
 
 # ----------------------------------------------------------------------------------------------
+# tifusion config
+
+
+def _cmd_config(args) -> int:
+    from .config import Config, ConfigError
+
+    try:
+        cfg = Config.load(args.file) if args.file else Config()
+        for item in args.set or []:
+            if "=" not in item:
+                raise UsageError(f"--set expects section.key=value, got {item!r}")
+            key, value = item.split("=", 1)
+            cfg.set(key.strip(), value.strip())
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    print(cfg.dump_toml(with_docs=not args.no_docs), end="")
+    return 0
+
+
+def add_config_parser(subparsers) -> None:
+    p = subparsers.add_parser("config", help="print the configuration (defaults, a file, overrides) as TOML",
+                              description="Print the pipeline configuration with units. --dump prints the "
+                                          "defaults; --file FILE.toml applies a file (unknown keys are errors).")
+    p.add_argument("--dump", action="store_true", help="print the configuration (the default action)")
+    p.add_argument("--file", default=None, help="a TOML file to apply over the defaults")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="an override (repeatable)")
+    p.add_argument("--no-docs", action="store_true", help="omit the unit comments")
+    p.set_defaults(func=_cmd_config)
+
+
+# ----------------------------------------------------------------------------------------------
 # Entry point
 
 #: One ``add_parser(subparsers)`` function per top-level command, in help order.
-COMMANDS = [add_body_parser, add_synth_parser]
+COMMANDS = [add_body_parser, add_synth_parser, add_config_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:
