@@ -1,0 +1,219 @@
+"""``SurfelFusion``: the body-free SurfelWarp engine — one call per depth frame.
+
+Per frame (ALGORITHM.md §3.1–3.3), each step a few kernel launches on the containers in
+``fields/``:
+
+1. upload + preprocess the depth (``solvers.preprocess``);
+2. first frame: surfels from every valid foreground pixel, the deformation graph sampled from
+   them (``solvers.graph_build``), identity warp; done;
+3. rigid projective ICP of the live surfels against the frame (``solvers.rigid_icp``), folded
+   into every node transform (left-multiplied), then the surfels and nodes re-warped;
+4. the non-rigid Gauss–Newton solve of the node twists (``solvers.warp_solver``, when present);
+5. fusion: index map, association, fusion, removal, append (``solvers.fusion``);
+6. graph growth over the appended surfels, new nodes taking the blended warp of the nodes
+   around them, then the appended surfels' node neighbours.
+
+Python only orchestrates: no loop over elements, and host reads are the few counts the
+graph-growth step needs (documented there).
+"""
+
+import logging
+import time
+
+import taichi as ti
+
+from .config import Config
+from .solvers.dualquat import ti_dq_blend4, ti_dq_from_rt, ti_dq_identity, ti_dq_mul, ti_dq_normalize
+
+log = logging.getLogger("tifusion.fusion")
+
+
+@ti.data_oriented
+class BlendedNodeInit:
+    """Node-initialisation hook for graph growth: a new node at reference position g takes the
+    dual-quaternion blend of the 4 nearest existing nodes (Gaussian weights, r_node), as
+    SurfelWarp does, so surfels that gain the new node keep the warp they had.
+
+    Brute force over the existing nodes (at most a few thousand), run only for new nodes.
+    """
+
+    def __init__(self, graph, count_before):
+        self.graph = graph
+        #: () i32: nodes that existed before the growth call (the ones that may be blended).
+        self.count_before = count_before
+
+    @ti.func
+    def node_dq(self, position):
+        g = self.graph
+        n = self.count_before[None]
+        best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
+        best_i = ti.Vector([-1, -1, -1, -1])
+        for k in range(n):
+            d = (g.ref_pos[k] - position).norm_sqr()
+            if d < best_d[3]:
+                # insert into the sorted 4-list: replace the last, bubble it up (static indices)
+                best_d[3] = d
+                best_i[3] = k
+                for s in ti.static(range(3, 0, -1)):
+                    if best_d[s] < best_d[s - 1]:
+                        best_d[s], best_d[s - 1] = best_d[s - 1], best_d[s]
+                        best_i[s], best_i[s - 1] = best_i[s - 1], best_i[s]
+        out = ti_dq_identity()
+        if best_i[0] >= 0:
+            r2 = g.node_radius[None] * g.node_radius[None]
+            w = ti.Vector([0.0, 0.0, 0.0, 0.0])
+            q = ti.Matrix.zero(ti.f32, 4, 8)
+            for s in ti.static(range(4)):
+                if best_i[s] >= 0:
+                    w[s] = ti.exp(-(best_d[s] - best_d[0]) / (2.0 * r2))
+                    for c in ti.static(range(8)):
+                        q[s, c] = g.dq[best_i[s]][c]
+            out = ti_dq_blend4(ti.Vector([q[0, c] for c in ti.static(range(8))]),
+                               ti.Vector([q[1, c] for c in ti.static(range(8))]),
+                               ti.Vector([q[2, c] for c in ti.static(range(8))]),
+                               ti.Vector([q[3, c] for c in ti.static(range(8))]), w)
+        return out
+
+
+@ti.data_oriented
+class _RigidFold:
+    """Left-multiplies every node transform by the rigid ICP transform (one launch)."""
+
+    @ti.kernel
+    def fold(self, graph: ti.template(), transform: ti.template()):
+        T = transform[None]
+        R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]], [T[2, 0], T[2, 1], T[2, 2]]])
+        t = ti.Vector([T[0, 3], T[1, 3], T[2, 3]])
+        q = ti_dq_from_rt(R, t)
+        for k in range(graph.count[None]):
+            graph.dq[k] = ti_dq_normalize(ti_dq_mul(q, graph.dq[k]))
+
+
+class SurfelFusion:
+    """Fuse a depth sequence into a warped surfel model (no body model).
+
+    ``SurfelFusion(config).process(frame)`` advances one frame (a ``tifusion.io.Frame``, depth
+    in metres) given the sequence's ``tifusion.io.Intrinsics``; the fields live in
+    ``self.surfels``, ``self.graph`` and ``self.frame``. ``run(sequence)`` loops.
+    """
+
+    def __init__(self, config: Config | None = None, intrinsics=None):
+        self.config = config or Config()
+        self.intrinsics = intrinsics
+        self.t = 0
+        self._built = False
+        self.timings = []
+
+    # ---- construction ----------------------------------------------------------------------
+    def _build(self, intr):
+        from tifusion.fields.frame import Frame
+        from tifusion.fields.graph import DeformationGraph
+        from tifusion.fields.surfels import Surfels
+        from tifusion.solvers.fusion import SurfelFuser
+        from tifusion.solvers.graph_build import GraphBuilder
+        from tifusion.solvers.rigid_icp import RigidICP
+
+        c = self.config
+        self.intrinsics = intr
+        self.frame = Frame(intr.height, intr.width, intrinsics=intr)
+        self.surfels = Surfels(c.capacity.surfels)
+        self.graph = DeformationGraph(c.capacity.nodes, node_radius=c.warp.node_radius)
+        self.builder = GraphBuilder(self.surfels, self.graph, c.graph)
+        self.fuser = SurfelFuser(self.surfels, self.graph, self.frame, c.fusion)
+        self.icp = RigidICP(c.rigid_icp)
+        self._fold = _RigidFold()
+        self._count_before = ti.field(ti.i32, shape=())
+        self._node_init = BlendedNodeInit(self.graph, self._count_before)
+        self.solver = None
+        try:
+            from tifusion.solvers.warp_solver import WarpSolver
+
+            self.solver = WarpSolver(self.surfels, self.graph, self.frame, c.warp_solver)
+        except ImportError:
+            log.warning("the non-rigid warp solver is not available: tracking is rigid only")
+        self._built = True
+
+    # ---- per frame ---------------------------------------------------------------------------
+    def _rewarp(self):
+        from tifusion.solvers.warp import warp_nodes, warp_surfels
+
+        s, g = self.surfels, self.graph
+        n = s.live_count()
+        if n:
+            warp_surfels(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, g.dq,
+                         s.live_pos_conf, s.live_normal_radius, 0, n)
+        m = g.node_count()
+        if m:
+            warp_nodes(g.ref_pos, g.dq, g.live_pos, 0, m)
+
+    def process(self, frame) -> dict:
+        """Advance one frame; returns a dict of per-stage milliseconds and counts."""
+        from tifusion.solvers.preprocess import preprocess
+
+        if not self._built:
+            if self.intrinsics is None:
+                raise ValueError("SurfelFusion: intrinsics are needed (pass them to the constructor)")
+            self._build(self.intrinsics)
+        tm = {}
+        t0 = time.perf_counter()
+        self.frame.upload(frame.depth, frame.color, frame.mask, frame_index=self.t)
+        preprocess(self.frame, self.config.preprocess)
+        tm["preprocess"] = time.perf_counter() - t0
+        if self.t == 0:
+            t1 = time.perf_counter()
+            self.fuser.first_frame(0)
+            self.builder.initialise()
+            self._rewarp()
+            tm["first_frame"] = time.perf_counter() - t1
+        else:
+            t1 = time.perf_counter()
+            s = self.surfels
+            self.icp.solve(s.live_pos_conf, s.live_normal_radius, s.count, self.frame)
+            self._fold.fold(self.graph, self.icp.transform)
+            self._rewarp()
+            tm["rigid_icp"] = time.perf_counter() - t1
+            if self.solver is not None:
+                t2 = time.perf_counter()
+                self.solver.solve()
+                tm["warp_solve"] = time.perf_counter() - t2
+            t3 = time.perf_counter()
+            self.fuser.step(self.t)
+            tm["fusion"] = time.perf_counter() - t3
+            t4 = time.perf_counter()
+            start, count = self.surfels.last_append_range()
+            if count:
+                self._count_before[None] = self.graph.node_count()
+                self.builder.grow(start, count, node_init=self._node_init)
+                from tifusion.solvers.warp import warp_nodes, warp_surfels
+
+                warp_surfels(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, self.graph.dq,
+                             s.live_pos_conf, s.live_normal_radius, start, count)
+                m = self.graph.node_count()
+                warp_nodes(self.graph.ref_pos, self.graph.dq, self.graph.live_pos, 0, m)
+            tm["graph"] = time.perf_counter() - t4
+        ti.sync()
+        tm["total"] = time.perf_counter() - t0
+        out = {k: 1e3 * v for k, v in tm.items()}
+        out.update(frame=self.t, surfels=self.surfels.live_count(), nodes=self.graph.node_count())
+        self.timings.append(out)
+        self.t += 1
+        return out
+
+    def run(self, sequence, callback=None, max_frames=None):
+        """Process every frame of a ``tifusion.io`` sequence (prefetched); returns the timings."""
+        if self.intrinsics is None:
+            self.intrinsics = sequence.intrinsics
+        for i, fr in enumerate(sequence.frames(prefetch=4)):
+            if max_frames is not None and i >= max_frames:
+                break
+            info = self.process(fr)
+            if callback is not None:
+                callback(self, info)
+        return self.timings
+
+    def live_surfels(self) -> dict:
+        """numpy copies of the live surfels: position (n, 3), normal (n, 3), confidence, radius."""
+        d = self.surfels.to_numpy()
+        return {"position": d["live_pos_conf"][:, :3], "confidence": d["live_pos_conf"][:, 3],
+                "normal": d["live_normal_radius"][:, :3], "radius": d["live_normal_radius"][:, 3]}
+
