@@ -143,8 +143,13 @@ class WarpSolverOptions:
     lambda_data: float = 1.0
     """Weight of E_data (SurfelWarp: 1)."""
 
-    lambda_reg: float = 2.3
-    """Weight of E_reg (SurfelWarp: 2.3)."""
+    lambda_reg: float = 0.2
+    """Weight of E_reg (SurfelWarp: 2.3). Lowered: measured on the built-in body's synthetic
+    ``squat`` at 320x240 without noise (bilateral filter off, 25 frames), the live surfels' mean
+    distance to the GT body was 14.5 mm with 2.3, 2.4 mm with 0.2 and 1.5 mm with 0.05 (which
+    then broke away by frame 29). SurfelWarp's value balances many more surfels per node (its
+    data term grows with image resolution while E_reg does not), so it over-stiffens the graph
+    here. Re-tune with the body terms."""
 
     robust_sigma: float = 0.01
     """Metres. σ of the Geman–McClure loss ψ_σ(r) = σ² r² / (r² + σ²) (module docstring)."""

@@ -523,17 +523,18 @@ def test_normal_equations_match_dense_assembly(linearized, hinge):
 
 @pytest.fixture(scope="module")
 def hinge_solve(containers, hinge):
-    """Solve the hinge scene from identity with the default options (6 × 10 iterations), then
-    continue for 2 more iterations from where it stopped."""
+    """Solve the hinge scene from identity with the default iteration counts (6 × 10) and
+    SurfelWarp's λ_reg = 2.3 (the scene was sized for it; the default is lower), then continue
+    for 2 more iterations from where it stopped."""
     c = containers
-    o = WarpSolverOptions()
+    o = WarpSolverOptions(lambda_reg=2.3)
     n = len(hinge["nodes"])
     load(c.surfels, c.graph, c.frame, hinge, identity_dq(n))
     it1, e1 = c.solver.solve(o)
     first = SimpleNamespace(iterations=it1, energy=e1, history=c.solver.history(), result=c.solver.last_result,
                             dq=c.graph.to_numpy()["dq"].astype(np.float64), live=c.surfels.to_numpy(),
                             live_nodes=c.graph.to_numpy()["live_pos"])
-    c.solver.solve(WarpSolverOptions(gn_iterations=2))
+    c.solver.solve(WarpSolverOptions(gn_iterations=2, lambda_reg=2.3))
     return SimpleNamespace(first=first, again=c.solver.history(), opts=o)
 
 
@@ -545,7 +546,7 @@ def test_energy_falls_every_iteration(hinge_solve):
     assert np.all(E[1:] <= E[:-1] * (1.0 + ENERGY_NOISE_REL)), E
     assert E[-1] <= FINAL_ENERGY_FRACTION * E[0], E
     assert np.all(h["pairs"] > 0.9 * len(hinge_solve.first.live["t_init"]))
-    assert np.allclose(E, WarpSolverOptions().lambda_data * h["data"] + WarpSolverOptions().lambda_reg * h["reg"],
+    assert np.allclose(E, hinge_solve.opts.lambda_data * h["data"] + hinge_solve.opts.lambda_reg * h["reg"],
                        rtol=1e-12)
     # A solve continues from the transforms it finds: its start is the previous solve's end.
     assert abs(hinge_solve.again["energy"][0] - E[-1]) <= TOL_F32 * E[-1]

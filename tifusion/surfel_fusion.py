@@ -97,8 +97,10 @@ class SurfelFusion:
     ``self.surfels``, ``self.graph`` and ``self.frame``. ``run(sequence)`` loops.
     """
 
-    def __init__(self, config: Config | None = None, intrinsics=None):
+    def __init__(self, config: Config | None = None, intrinsics=None, profile: bool = False):
         self.config = config or Config()
+        #: sync the device after each stage so per-stage times are device times (benchmarks)
+        self.profile = bool(profile)
         self.intrinsics = intrinsics
         self.t = 0
         self._built = False
@@ -155,15 +157,18 @@ class SurfelFusion:
                 raise ValueError("SurfelFusion: intrinsics are needed (pass them to the constructor)")
             self._build(self.intrinsics)
         tm = {}
+        sync = ti.sync if self.profile else (lambda: None)
         t0 = time.perf_counter()
         self.frame.upload(frame.depth, frame.color, frame.mask, frame_index=self.t)
         preprocess(self.frame, self.config.preprocess)
+        sync()
         tm["preprocess"] = time.perf_counter() - t0
         if self.t == 0:
             t1 = time.perf_counter()
             self.fuser.first_frame(0)
             self.builder.initialise()
             self._rewarp()
+            sync()
             tm["first_frame"] = time.perf_counter() - t1
         else:
             t1 = time.perf_counter()
@@ -171,13 +176,16 @@ class SurfelFusion:
             self.icp.solve(s.live_pos_conf, s.live_normal_radius, s.count, self.frame)
             self._fold.fold(self.graph, self.icp.transform)
             self._rewarp()
+            sync()
             tm["rigid_icp"] = time.perf_counter() - t1
             if self.solver is not None:
                 t2 = time.perf_counter()
                 self.solver.solve()
+                sync()
                 tm["warp_solve"] = time.perf_counter() - t2
             t3 = time.perf_counter()
             self.fuser.step(self.t)
+            sync()
             tm["fusion"] = time.perf_counter() - t3
             t4 = time.perf_counter()
             start, count = self.surfels.last_append_range()
@@ -190,6 +198,7 @@ class SurfelFusion:
                              s.live_pos_conf, s.live_normal_radius, start, count)
                 m = self.graph.node_count()
                 warp_nodes(self.graph.ref_pos, self.graph.dq, self.graph.live_pos, 0, m)
+            sync()
             tm["graph"] = time.perf_counter() - t4
         ti.sync()
         tm["total"] = time.perf_counter() - t0

@@ -1,0 +1,150 @@
+"""Fusion benchmark: per-stage times of the body-free surfel pipeline on a synthetic person sequence.
+
+    python benchmarks/bench_fusion.py --arch cuda [--frames 60] [--size 640x480] [--motion wave]
+                                      [--noise kinect] [--seq EXISTING_SEQ] [--json OUT.json]
+
+Prints per-stage medians (preprocess, rigid ICP, GN + PCG, fusion, graph update, total),
+frames per second, surfel and node counts, Taichi kernel launches per frame (counted by
+wrapping ``Kernel.__call__``), host reads of fields per frame, and a memory table: the surfel
+model (surfels + graph at their capacities) against a TSDF volume covering the same bounding box
+at 5 mm voxels (4-byte TSDF + 4-byte weight per voxel, the volumetric baseline).
+
+Stage times sync the device after each stage (``SurfelFusion(profile=True)``), so they add a
+little sync cost each; ``--no-profile`` times whole frames only. The first ``--warmup`` frames
+(kernel compilation) are left out of the medians.
+"""
+
+import argparse
+import json
+import pathlib
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+class LaunchCounter:
+    """Counts Taichi kernel launches and field host reads while ``on``."""
+
+    def __init__(self):
+        from taichi.lang import kernel_impl
+        from taichi.lang.matrix import MatrixField
+        from taichi.lang.field import ScalarField
+
+        self.launches = self.reads = 0
+        self.on = False
+        call = kernel_impl.Kernel.__call__
+        counter = self
+
+        def counted_call(kself, *a, **k):
+            if counter.on:
+                counter.launches += 1
+            return call(kself, *a, **k)
+
+        kernel_impl.Kernel.__call__ = counted_call
+        for cls in (ScalarField, MatrixField):
+            for name in ("__getitem__", "to_numpy"):
+                orig = getattr(cls, name)
+
+                def counted(fself, *a, _orig=orig, **k):
+                    if counter.on:
+                        counter.reads += 1
+                    was, counter.on = counter.on, False
+                    try:
+                        return _orig(fself, *a, **k)
+                    finally:
+                        counter.on = was
+
+                setattr(cls, name, counted)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arch", default="cuda", choices=["cuda", "cpu", "auto"])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--size", default="640x480")
+    ap.add_argument("--motion", default="wave")
+    ap.add_argument("--noise", default="kinect", choices=["kinect", "none"])
+    ap.add_argument("--seq", default=None, help="an existing sequence (else one is generated)")
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+
+    import taichi as ti
+
+    import tifusion
+    from tifusion.config import Config
+    from tifusion.io import open_sequence
+    from tifusion.surfel_fusion import SurfelFusion
+
+    arch = tifusion.init(args.arch)
+    device = "cpu"
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            device = torch.cuda.get_device_name(0)
+    except Exception:
+        pass
+    seq_path = args.seq
+    if seq_path is None:
+        from tifusion.synth.scene import SynthOptions, generate
+
+        w, h = (int(x) for x in args.size.split("x"))
+        seq_path = pathlib.Path(tempfile.mkdtemp(prefix="tifusion_bench_")) / "seq"
+        t0 = time.perf_counter()
+        generate(seq_path, SynthOptions(frames=args.frames, width=w, height=h, motion=args.motion,
+                                        noise=args.noise), progress=False)
+        print(f"generated {args.frames} frames ({w}x{h}) in {time.perf_counter() - t0:.1f} s")
+    seq = open_sequence(seq_path)
+    cfg = Config()
+    fusion = SurfelFusion(cfg, seq.intrinsics, profile=not args.no_profile)
+    counter = LaunchCounter()
+    rows, launches, reads = [], [], []
+    for i, fr in enumerate(seq.frames(prefetch=4)):
+        if i >= args.frames:
+            break
+        counter.launches = counter.reads = 0
+        counter.on = True
+        info = fusion.process(fr)
+        counter.on = False
+        if i >= args.warmup:
+            rows.append(info)
+            launches.append(counter.launches)
+            reads.append(counter.reads)
+    stages = ["preprocess", "rigid_icp", "warp_solve", "fusion", "graph", "total"]
+    med = {s: statistics.median([r[s] for r in rows if s in r]) for s in stages if any(s in r for r in rows)}
+    last = rows[-1]
+    # memory: the surfel model at capacity vs a TSDF over the live model's bounding box at 5 mm
+    live = fusion.live_surfels()["position"]
+    lo, hi = live.min(0), live.max(0)
+    vox = np.ceil((hi - lo) / 0.005).astype(int) + 1
+    tsdf_mb = float(np.prod(vox)) * 8 / 2**20
+    per_surfel = 4 * (4 * 4) + 4 + 4 * 2 + 16 + 16 + 4 + 16 + 16     # records, colour, times, nodes, body
+    surfel_mb = cfg.capacity.surfels * per_surfel / 2**20
+    node_mb = cfg.capacity.nodes * (12 * 2 + 32 + 32 + 4) / 2**20
+    print(f"\nfusion benchmark — {device} ({arch}), {time.strftime('%Y-%m-%d')}, {len(rows)} frames "
+          f"after {args.warmup} warm-up, {seq.intrinsics.width}x{seq.intrinsics.height}")
+    print(f"{'stage':14s} {'median ms':>10s}")
+    for s, v in med.items():
+        print(f"{s:14s} {v:10.3f}")
+    print(f"frames/s {1e3 / med['total']:.1f}; surfels {last['surfels']}, nodes {last['nodes']}; "
+          f"kernel launches per frame {statistics.median(launches):.0f}, host reads per frame "
+          f"{statistics.median(reads):.0f}")
+    print(f"memory: surfel model at capacity {surfel_mb + node_mb:.1f} MB "
+          f"({cfg.capacity.surfels} surfels, {cfg.capacity.nodes} nodes); TSDF over the live bounding box "
+          f"{vox[0]}x{vox[1]}x{vox[2]} at 5 mm: {tsdf_mb:.1f} MB")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(dict(device=device, arch=arch, medians=med, launches=launches, reads=reads,
+                           surfels=last["surfels"], nodes=last["nodes"], tsdf_mb=tsdf_mb,
+                           surfel_model_mb=surfel_mb + node_mb), fh, indent=1)
+    ti.sync()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
