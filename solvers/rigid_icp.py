@@ -67,7 +67,7 @@ import numpy as np
 import taichi as ti
 from taichi.lang import impl as _ti_impl
 
-from tifusion.fields.frame import PIXEL_SURFEL
+from .correspondence import MIN_DEPTH, ti_projective_partner  # noqa: F401  (MIN_DEPTH re-exported)
 
 from .geometry import np_rodrigues, np_so3_left_jacobian, ti_rodrigues, ti_so3_left_jacobian
 
@@ -78,7 +78,6 @@ from .geometry import np_rodrigues, np_so3_left_jacobian, ti_rodrigues, ti_so3_l
 PIVOT_REL = 1e-10
 
 # Surfels nearer than this to the camera plane (metres) are not projected.
-MIN_DEPTH = 1e-4
 
 # Threads of the reduction's second stage (see the module docstring); lanes are a multiple of it.
 REDUCE_THREADS = 256
@@ -345,27 +344,6 @@ def _func_live_count(pos: ti.template(), nrm: ti.template(), count_field: ti.tem
 
 
 @ti.func
-def _func_match(frame: ti.template(), p, n, max_dist2, min_dot, only_fg):
-    """Flat index i·W + j of the projective partner pixel of a moved surfel (p, n), or −1."""
-    W = ti.static(frame.width)
-    H = ti.static(frame.height)
-    pix = -1
-    if p[2] > MIN_DEPTH:
-        k = frame.intrinsics[None]
-        u = k[0] * p[0] / p[2] + k[2]
-        v = k[1] * p[1] / p[2] + k[3]
-        if u > -0.5 and u < W - 0.5 and v > -0.5 and v < H - 0.5:
-            j = ti.min(ti.cast(ti.floor(u + 0.5), ti.i32), W - 1)
-            i = ti.min(ti.cast(ti.floor(v + 0.5), ti.i32), H - 1)
-            if ti.cast(frame.valid[i, j], ti.i32) == PIXEL_SURFEL and (
-                    only_fg == 0 or frame.foreground[i, j] != 0):
-                d = p - frame.vertex[i, j]
-                if d.norm_sqr() <= max_dist2 and n.dot(frame.normal[i, j]) >= min_dot:
-                    pix = i * W + j
-    return pix
-
-
-@ti.func
 def _func_robust_weight(r, scale, robust: ti.template()):
     """IRLS weight of residual r (metres) for the robust kind (module docstring), 1 for "none"."""
     w = 1.0
@@ -476,7 +454,7 @@ class RigidICP:
                     if keep:
                         p = R @ _func_xyz(pos[i]) + t
                         n = R @ _func_xyz(nrm[i])
-                        pix = _func_match(frame, p, n, max_dist * max_dist, min_dot, only_fg)
+                        pix = ti_projective_partner(frame, p, n, max_dist * max_dist, min_dot, only_fg)
                         if pix >= 0:
                             a = pix // frame.width
                             b = pix - a * frame.width
@@ -582,7 +560,7 @@ class RigidICP:
                 if ti.static(pos.n == 4):
                     keep = pos[i][3] >= c_min
                 if keep:
-                    pix = _func_match(frame, R @ _func_xyz(pos[i]) + t, R @ _func_xyz(nrm[i]),
+                    pix = ti_projective_partner(frame, R @ _func_xyz(pos[i]) + t, R @ _func_xyz(nrm[i]),
                                       max_dist * max_dist, min_dot, only_fg)
             out_pixel[i] = pix
 

@@ -91,7 +91,7 @@ import numpy as np
 import taichi as ti
 from taichi.lang import impl as _ti_impl
 
-from tifusion.fields.frame import PIXEL_SURFEL
+from .correspondence import MIN_DEPTH, ti_projective_partner  # noqa: F401  (MIN_DEPTH re-exported)
 from tifusion.fields.graph import NODE_NEIGHBOURS
 
 from .dualquat import (DQ_NORM_EPS, np_dq_conj, np_dq_from_qt, np_dq_mul, np_dq_normalize,
@@ -104,7 +104,6 @@ from .warp import K_NODES
 log = logging.getLogger("tifusion.warp_solver")
 
 # Surfels nearer than this to the camera plane (metres) are not projected.
-MIN_DEPTH = 1e-4
 
 # Slot pairs (a, b), a ≤ b, of a surfel's K_NODES nodes: the blocks one data pair touches.
 _SLOT_PAIRS = [(a, b) for a in range(K_NODES) for b in range(a, K_NODES)]
@@ -296,27 +295,6 @@ def _func_xyz(v):
 
 
 @ti.func
-def _func_partner(frame: ti.template(), p, n, max_d2, min_dot, only_fg):
-    """Flat index i·W + j of the projective partner pixel of a warped surfel (p, n), or −1."""
-    W = ti.static(frame.width)
-    H = ti.static(frame.height)
-    pix = -1
-    if p[2] > MIN_DEPTH:
-        k = frame.intrinsics[None]
-        u = k[0] * p[0] / p[2] + k[2]
-        v = k[1] * p[1] / p[2] + k[3]
-        if u > -0.5 and u < W - 0.5 and v > -0.5 and v < H - 0.5:
-            j = ti.min(ti.cast(ti.floor(u + 0.5), ti.i32), W - 1)
-            i = ti.min(ti.cast(ti.floor(v + 0.5), ti.i32), H - 1)
-            if ti.cast(frame.valid[i, j], ti.i32) == PIXEL_SURFEL and (
-                    only_fg == 0 or frame.foreground[i, j] != 0):
-                d = p - frame.vertex[i, j]
-                if d.norm_sqr() <= max_d2 and n.dot(frame.normal[i, j]) >= min_dot:
-                    pix = i * W + j
-    return pix
-
-
-@ti.func
 def _func_reg_jacobians(pi, pj):
     """(∂r/∂ξ_i, ∂r/∂ξ_j), both 3×6, of r = T_i g_j − T_j g_j at ξ = 0; pi = T_i g_j, pj = T_j g_j."""
     return ti_twist_point_jacobian(pi), -ti_twist_point_jacobian(pj)
@@ -478,7 +456,7 @@ class WarpSolver:
                         U = ti_dq_normalize(Q)
                         v = ti_dq_transform_point(U, _func_xyz(pc))
                         n = ti_dq_transform_normal(U, _func_xyz(S.ref_normal_radius[i]))
-                        pix = _func_partner(frame, v, n, max_d2, min_dot, only_fg)
+                        pix = ti_projective_partner(frame, v, n, max_d2, min_dot, only_fg)
                         if pix >= 0:
                             a = pix // W
                             b = pix - a * W
