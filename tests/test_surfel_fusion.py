@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from test_synth import point_mesh_distance
+from tifusion.metrics import point_mesh_distance
 from tifusion import SMPLModel
 from tifusion.config import Config
 from tifusion.io import open_sequence

@@ -7,56 +7,14 @@ import sys
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from conftest import SHARED, TOL_LBS
 from tifusion import SMPLModel
 from tifusion.io import open_sequence
+from tifusion.metrics import point_mesh_distance
 from tifusion.synth.scene import SynthOptions, generate
 
 TOL_SURFACE = 5e-4   # back-projected noise-free depth to the GT body surface, metres (the issue's bound)
-
-
-def _point_triangle_distance(p, a, b, c):
-    """Exact distance from points p (M, 3) to triangles (a, b, c) (M, 3) each, float64."""
-    ab, ac, ap = b - a, c - a, p - a
-    n = np.cross(ab, ac)
-    nn = np.maximum((n * n).sum(1), 1e-30)
-    # projection onto the plane, barycentric coordinates
-    w = p - (ap * n).sum(1, keepdims=True) * n / nn[:, None]
-    v0, v1, v2 = ab, ac, w - a
-    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
-    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
-    den = np.maximum(d00 * d11 - d01 * d01, 1e-30)
-    bv = (d11 * d20 - d01 * d21) / den
-    bw = (d00 * d21 - d01 * d20) / den
-    inside = (bv >= 0) & (bw >= 0) & (bv + bw <= 1)
-    d_in = np.linalg.norm(p - w, axis=1)
-
-    def seg(p, x, y):
-        d = y - x
-        t = np.clip(((p - x) * d).sum(1) / np.maximum((d * d).sum(1), 1e-30), 0, 1)
-        return np.linalg.norm(p - (x + t[:, None] * d), axis=1)
-
-    d_edge = np.minimum(np.minimum(seg(p, a, b), seg(p, b, c)), seg(p, c, a))
-    return np.where(inside, d_in, d_edge)
-
-
-def point_mesh_distance(points, verts, faces, k=24):
-    """Distance of each point to a triangle mesh: exact over the faces around its k nearest vertices."""
-    verts = verts.astype(np.float64)
-    _, nearest = cKDTree(verts).query(points, k=k)
-    vf = [[] for _ in range(len(verts))]
-    for fi, f in enumerate(faces):
-        for vi in f:
-            vf[vi].append(fi)
-    best = np.full(len(points), np.inf)
-    for i, p in enumerate(points):
-        cand = np.unique(np.concatenate([vf[j] for j in nearest[i]]))
-        tri = verts[faces[cand]]
-        d = _point_triangle_distance(np.repeat(p[None], len(cand), 0), tri[:, 0], tri[:, 1], tri[:, 2])
-        best[i] = d.min()
-    return best
 
 
 @pytest.fixture(scope="module")
@@ -165,3 +123,24 @@ def test_synth_cli_with_bvh_clip(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "tifusion", "synth", str(tmp_path / "x"), "--motion", "moonwalk",
                           "--frames", "1", "--arch", "cpu"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "moonwalk" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_point_mesh_distance_against_brute_force():
+    """The metric used above, against an all-faces brute force on a small random mesh."""
+    from tifusion.metrics import point_triangle_distance
+
+    rng = np.random.default_rng(2)
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    pts = rng.normal(0, 0.2, (60, 3))
+    got = point_mesh_distance(pts, v, f)
+    tri = v[f]
+    brute = np.array([point_triangle_distance(np.repeat(p[None], len(f), 0), tri[:, 0], tri[:, 1], tri[:, 2]).min()
+                      for p in pts])
+    assert np.abs(got - brute).max() <= 1e-12
+    # and the exact geometry of one triangle
+    a, b, c = (np.array([[0, 0, 0.]]), np.array([[1, 0, 0.]]), np.array([[0, 1, 0.]]))
+    for p, d in (([0.2, 0.2, 0.5], 0.5), ([2, 0, 0], 1.0), ([-1, -1, 0], np.sqrt(2)), ([0.5, 0.5, 0.1], 0.1)):
+        assert abs(point_triangle_distance(np.array([p], float), a, b, c)[0] - d) <= 1e-12
