@@ -137,6 +137,7 @@ _EMPTY_KEY = 0x7FFFFFFFFFFFFFFF
 # Append modes of the one append kernel.
 _MODE_FIRST_FRAME = 0
 _MODE_CANDIDATES = 1
+_MODE_REINIT = 2      # append this frame's uncovered / strained candidates with ref = live
 
 
 @dataclasses.dataclass
@@ -454,6 +455,14 @@ class SurfelFuser:
         """Resolve the candidate pixels (nodes, topology, coverage, strain) and append the accepted
         ones in image order through the inverse warp. One launch, nothing read back."""
         self._append(int(t), _MODE_CANDIDATES)
+
+    def append_uncovered(self, t: int) -> None:
+        """Reinitialisation helper: append the unmatched pixels this frame left out (uncovered,
+        strained, or occupied by a surfel that did not match — after the reset only matched
+        surfels remain, so the occupant is usually gone), as new surfels with ref = live and no nodes (valid only while
+        every node transform is the identity, i.e. right after a reinitialisation reset). One
+        launch, nothing read back."""
+        self._append(int(t), _MODE_REINIT)
 
     def remove_unstable_and_redundant(self, t: int) -> None:
         """Mark unstable and redundant surfels and compact the container. Two launches."""
@@ -776,6 +785,10 @@ class SurfelFuser:
                     status = PIX_CANDIDATE
                 self.pixel_status[i, j] = status
                 self.match[i, j] = -1
+            elif mode == _MODE_REINIT:
+                st = self.pixel_status[i, j]
+                if st == PIX_UNCOVERED or st == PIX_STRAINED or st == PIX_OCCUPIED:
+                    flag = 1
             elif self.pixel_status[i, j] == PIX_CANDIDATE:
                 status = self._func_evaluate_candidate(p, i, j, search_r2, nearest_max2, topology_threshold,
                                                        delta_nn, strain_step, strain_max)

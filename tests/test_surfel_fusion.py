@@ -18,7 +18,7 @@ def body():
     return SMPLModel.builtin()
 
 
-def _run(body, tmp, motion, frames):
+def _run(body, tmp, motion, frames, **overrides):
     out = tmp / motion
     generate(out, SynthOptions(frames=frames, width=160, height=120, motion=motion, noise="none",
                                clothes=False, object=False, seed=5), model=body, progress=False)
@@ -26,6 +26,8 @@ def _run(body, tmp, motion, frames):
     cfg = Config()
     cfg.set("preprocess.bilateral_radius", "0")   # isolate tracking from the filter's smoothing bias
     cfg.capacity.surfels, cfg.capacity.nodes = 40_000, 2048
+    for key, value in overrides.items():
+        cfg.set(key.replace("__", "."), value)
     fusion = SurfelFusion(cfg, seq.intrinsics)
     gt = seq.gt()
     errors, counts = [], []
@@ -50,3 +52,13 @@ def test_slow_squat_is_tracked(body, tmp_path_factory):
     errors, counts, _ = _run(body, tmp_path_factory.mktemp("squat"), "squat", 10)
     assert errors[-1] <= TOL_TRACK_MM, errors
     assert counts[-1] <= 1.5 * counts[0], counts
+
+
+def test_reinitialisation_keeps_observed_surfels(body, tmp_path_factory):
+    errors, counts, fusion = _run(body, tmp_path_factory.mktemp("reinit"), "rest", 5, pipeline__reinit_every="2")
+    assert fusion.reinitialisations == 2                      # at frames 2 and 4
+    assert counts[-1] == counts[0] and max(errors) - min(errors) <= 0.2, (counts, errors)
+    d = fusion.surfels.to_numpy()
+    assert np.allclose(d["ref_pos_conf"][:, :3], d["live_pos_conf"][:, :3], atol=1e-5)
+    assert (d["t_obs"] == 4).all()                            # only surfels seen at the last reinit remain
+    assert fusion.graph.node_count() > 20

@@ -62,12 +62,23 @@ class CapacityOptions:
     """deformation-graph node capacity (SurfelWarp: 4096)"""
 
 
+@dataclasses.dataclass
+class PipelineOptions:
+    """Frame-to-frame orchestration of the surfel engine."""
+
+    reinit_every: int = 30
+    """frames between reinitialisations (SurfelWarp: 30); 0 turns them off. A reinitialisation
+    keeps the surfels observed in the current frame, makes their live positions the new
+    reference and resamples the graph with identity transforms."""
+
+
 class Config:
     """The whole pipeline configuration: one options object per section, attribute access."""
 
     def __init__(self, **sections):
-        self._names = ["capacity"] + [name for name, _ in _sections()]
+        self._names = ["capacity", "pipeline"] + [name for name, _ in _sections()]
         self.capacity = CapacityOptions()
+        self.pipeline = PipelineOptions()
         for name, cls in _sections():
             setattr(self, name, cls())
         for name, value in sections.items():

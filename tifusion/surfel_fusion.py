@@ -76,6 +76,21 @@ class BlendedNodeInit:
 
 
 @ti.data_oriented
+class _Reinit:
+    """Reinitialisation pass: keep the surfels observed at frame t, make live the new reference."""
+
+    @ti.kernel
+    def mark(self, s: ti.template(), keep: ti.template(), t: ti.i32):
+        for i in range(s.count[None]):
+            k = 0
+            if s.t_obs[i] == t:
+                k = 1
+            keep[i] = k
+            s.ref_pos_conf[i] = s.live_pos_conf[i]
+            s.ref_normal_radius[i] = s.live_normal_radius[i]
+
+
+@ti.data_oriented
 class _RigidFold:
     """Left-multiplies every node transform by the rigid ICP transform (one launch)."""
 
@@ -124,6 +139,8 @@ class SurfelFusion:
         self.fuser = SurfelFuser(self.surfels, self.graph, self.frame, c.fusion)
         self.icp = RigidICP(c.rigid_icp)
         self._fold = _RigidFold()
+        self._reinit = _Reinit()
+        self._keep = ti.field(ti.i32, shape=c.capacity.surfels)
         self._count_before = ti.field(ti.i32, shape=())
         self._node_init = BlendedNodeInit(self.graph, self._count_before)
         self.solver = None
@@ -200,6 +217,12 @@ class SurfelFusion:
                 warp_nodes(self.graph.ref_pos, self.graph.dq, self.graph.live_pos, 0, m)
             sync()
             tm["graph"] = time.perf_counter() - t4
+            every = self.config.pipeline.reinit_every
+            if every and self.t % every == 0:
+                t5 = time.perf_counter()
+                self.reinitialise()
+                sync()
+                tm["reinit"] = time.perf_counter() - t5
         ti.sync()
         tm["total"] = time.perf_counter() - t0
         out = {k: 1e3 * v for k, v in tm.items()}
@@ -207,6 +230,19 @@ class SurfelFusion:
         self.timings.append(out)
         self.t += 1
         return out
+
+    def reinitialise(self) -> None:
+        """SurfelWarp's periodic reinitialisation (ALGORITHM.md §3.3): keep the surfels observed
+        in the current frame, reset S_ref to their live positions, add the frame's pixels the old
+        graph left uncovered, resample the graph from all of them with identity transforms and
+        recompute their node neighbours. Drift and surfels left
+        behind by lost tracking do not outlive it."""
+        self._reinit.mark(self.surfels, self._keep, self.t)
+        self.surfels.compact(self._keep)
+        self.fuser.append_uncovered(self.t)     # what the old graph could not cover joins now
+        self.builder.initialise()
+        self._rewarp()
+        self.reinitialisations = getattr(self, "reinitialisations", 0) + 1
 
     def run(self, sequence, callback=None, max_frames=None):
         """Process every frame of a ``tifusion.io`` sequence (prefetched); returns the timings."""
