@@ -25,6 +25,8 @@ wants; the voxel grid is indexed per voxel, which is what one-candidate-per-voxe
 import numpy as np
 import taichi as ti
 
+from .alloc import ti_reserve_row
+
 from .surfels import CapacityError, _require_taichi
 
 # SurfelWarp's numbers.
@@ -123,12 +125,7 @@ class DeformationGraph:
 
         Same contract as ``Surfels._func_append``: read ``count`` only after the appending loop.
         """
-        slot = ti.atomic_add(self.count[None], 1)
-        if slot >= self.capacity:
-            ti.atomic_sub(self.count[None], 1)
-            ti.atomic_add(self.dropped[None], 1)
-            slot = -1
-        return slot
+        return ti_reserve_row(self.count, self.dropped, ti.static(self.capacity))
 
     # ------------------------------------------------------------------ host side
 

@@ -29,6 +29,8 @@ have been read yet.
 
 import numpy as np
 import taichi as ti
+
+from .alloc import ti_reserve_row
 from taichi.lang import impl as _ti_impl
 
 # SurfelWarp's surfel capacity.
@@ -211,12 +213,7 @@ class Surfels:
         ends at most at capacity. Inside the appending loop ``count`` may read above capacity for
         a moment: read it only after the loop.
         """
-        slot = ti.atomic_add(self.count[None], 1)
-        if slot >= self.capacity:
-            ti.atomic_sub(self.count[None], 1)
-            ti.atomic_add(self.dropped[None], 1)
-            slot = -1
-        return slot
+        return ti_reserve_row(self.count, self.dropped, ti.static(self.capacity))
 
     @ti.func
     def _func_init(self, i, position, confidence, normal, radius, color, t):

@@ -20,6 +20,7 @@ import pytest
 import taichi as ti
 from scipy.spatial.transform import Rotation
 
+from projective_reference import np_projective_match
 from conftest import TOL_F32, TOL_F64
 from tifusion.fields.frame import PIXEL_SURFEL, PIXEL_VERTEX, Frame
 from tifusion.solvers import rigid_icp as ri
@@ -49,11 +50,8 @@ TOL_FIXED_POINT_DEG = 0.005
 # Central finite differences in float64, step 1e-6: truncation ~1e-12, rounding ~1e-10.
 TOL_FD = 1e-8
 FD_STEP = 1e-6
-# Matching decisions closer than these to a threshold are left out of the exact comparisons
-# (float32 device against float64 numpy may round them either way): pixels, metres, unitless.
-MARGIN_PX = 1e-3
-MARGIN_M = 1e-6
-MARGIN_DOT = 1e-5
+# Matching decisions within projective_reference.MARGIN_* of a threshold are left out of the
+# exact comparisons (float32 device against float64 numpy may round them either way).
 
 CAM = SimpleNamespace(width=160, height=120, fx=150.0, fy=146.0, cx=79.3, cy=60.2)
 K = np.array([CAM.fx, CAM.fy, CAM.cx, CAM.cy])
@@ -156,24 +154,7 @@ def np_match(P, N, conf, T, maps, o):
     R, t = T[:3, :3], T[:3, 3]
     p = P @ R.T + t
     n = N @ R.T
-    H, W = maps["valid"].shape
-    z = p[:, 2]
-    ok = (conf >= o.min_confidence) & (z > ri.MIN_DEPTH)
-    zs = np.where(ok, z, 1.0)
-    u = K[0] * p[:, 0] / zs + K[2]
-    v = K[1] * p[:, 1] / zs + K[3]
-    ok &= (u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5)
-    j = np.clip(np.floor(u + 0.5), 0, W - 1).astype(int)
-    i = np.clip(np.floor(v + 0.5), 0, H - 1).astype(int)
-    ok &= maps["valid"][i, j] == PIXEL_SURFEL
-    if o.only_foreground:
-        ok &= maps["foreground"][i, j] != 0
-    d = np.linalg.norm(p - maps["vertex"][i, j].astype(np.float64), axis=1)
-    dot = np.sum(n * maps["normal"][i, j].astype(np.float64), axis=1)
-    ambiguous = ((np.abs(u + 0.5 - np.round(u + 0.5)) < MARGIN_PX) | (np.abs(v + 0.5 - np.round(v + 0.5)) < MARGIN_PX)
-                 | (np.abs(d - o.max_distance) < MARGIN_M) | (np.abs(dot - o.min_normal_dot) < MARGIN_DOT))
-    ok &= (d <= o.max_distance) & (dot >= o.min_normal_dot)
-    return np.where(ok, i * W + j, -1), ambiguous
+    return np_projective_match(p, n, conf, maps, K, o, ri.MIN_DEPTH)
 
 
 def np_weights(r, o):

@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 import taichi as ti
 
 from conftest import TOL_F32
+from projective_reference import np_projective_match
 from tifusion.fields.frame import PIXEL_SURFEL, Frame
 from tifusion.fields.graph import NODE_NEIGHBOURS, DeformationGraph
 from tifusion.fields.surfels import Surfels
@@ -40,9 +41,6 @@ FD_STEP = 1e-6
 MIN_APPROX_GAP = 20 * TOL_F32
 # Matching decisions closer than these to a threshold are left out of exact comparisons (float32
 # device against float64 numpy may round them either way): pixels, metres, unitless.
-MARGIN_PX = 1e-3
-MARGIN_M = 1e-6
-MARGIN_DOT = 1e-5
 # Rigid recovery (the brief's bound): every node within 1 mm / 0.1° of the true motion after
 # N_RIGID Gauss–Newton iterations of 10 PCG iterations on exact maps. Measured: 0.86 mm / 0.30°
 # after 5 iterations, 0.032 mm / 0.021° after 10, and a floor of 0.019 mm / 0.019° from 15 on
@@ -280,25 +278,7 @@ def np_live(scene, dq):
 def np_match(scene, dq, o):
     """Float64 projective association: (partner flat pixel or −1 per surfel, ambiguous mask)."""
     p, n = np_live(scene, dq)
-    maps = scene["maps"]
-    H, W = maps["valid"].shape
-    z = p[:, 2]
-    ok = (scene["conf"] >= o.min_confidence) & (z > ws.MIN_DEPTH)
-    zs = np.where(ok, z, 1.0)
-    u = K[0] * p[:, 0] / zs + K[2]
-    v = K[1] * p[:, 1] / zs + K[3]
-    ok &= (u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5)
-    j = np.clip(np.floor(u + 0.5), 0, W - 1).astype(int)
-    i = np.clip(np.floor(v + 0.5), 0, H - 1).astype(int)
-    ok &= maps["valid"][i, j] == PIXEL_SURFEL
-    if o.only_foreground:
-        ok &= maps["foreground"][i, j] != 0
-    d = np.linalg.norm(p - maps["vertex"][i, j].astype(np.float64), axis=1)
-    dot = np.sum(n * maps["normal"][i, j].astype(np.float64), axis=1)
-    ambiguous = ((np.abs(u + 0.5 - np.round(u + 0.5)) < MARGIN_PX) | (np.abs(v + 0.5 - np.round(v + 0.5)) < MARGIN_PX)
-                 | (np.abs(d - o.max_distance) < MARGIN_M) | (np.abs(dot - o.min_normal_dot) < MARGIN_DOT))
-    ok &= (d <= o.max_distance) & (dot >= o.min_normal_dot)
-    return np.where(ok, i * W + j, -1), ambiguous
+    return np_projective_match(p, n, scene["conf"], scene["maps"], K, o, ws.MIN_DEPTH)
 
 
 def np_data_residual(scene, dq, surfel, pixel):
