@@ -481,15 +481,8 @@ def _coo_json(m) -> dict:
 # .pkl: the restricted unpickler
 
 
-class _ChumpyNode:
-    """Inert stand-in for a pickled chumpy object: it keeps the pickled state and nothing else.
-
-    chumpy's ``Ch.__getstate__`` pickles the instance ``__dict__``; a plain ``Ch`` holds its value
-    under ``x``, a derived node its operands (``a``, ``b``) and parameters. :func:`_chumpy_value`
-    evaluates the few node types a model file plausibly holds.
-    """
-
-    chumpy_class = "chumpy.ch.Ch"
+class _InertNode:
+    """Base of the unpickler's stand-ins: constructing one runs nothing and keeps only its state."""
 
     def __new__(cls, *args, **kwargs):
         obj = object.__new__(cls)
@@ -498,6 +491,17 @@ class _ChumpyNode:
 
     def __init__(self, *args, **kwargs):
         pass
+
+
+class _ChumpyNode(_InertNode):
+    """Inert stand-in for a pickled chumpy object: it keeps the pickled state and nothing else.
+
+    chumpy's ``Ch.__getstate__`` pickles the instance ``__dict__``; a plain ``Ch`` holds its value
+    under ``x``, a derived node its operands (``a``, ``b``) and parameters. :func:`_chumpy_value`
+    evaluates the few node types a model file plausibly holds.
+    """
+
+    chumpy_class = "chumpy.ch.Ch"
 
     def __setstate__(self, state):
         if isinstance(state, tuple) and len(state) == 2:  # (dict state, slot state)
@@ -509,7 +513,7 @@ class _ChumpyNode:
         self.state = state if isinstance(state, dict) else {"x": state}
 
 
-class _SparseNode:
+class _SparseNode(_InertNode):
     """Inert stand-in for a pickled scipy sparse matrix; rebuilt from its stored index arrays.
 
     Rebuilding from ``data``/``indices``/``indptr``/``shape`` rather than restoring the scipy
@@ -517,14 +521,6 @@ class _SparseNode:
     """
 
     fmt = "csc"
-
-    def __new__(cls, *args, **kwargs):
-        obj = object.__new__(cls)
-        obj.state = {}
-        return obj
-
-    def __init__(self, *args, **kwargs):
-        pass
 
     def __setstate__(self, state):
         self.state = state if isinstance(state, dict) else {}
