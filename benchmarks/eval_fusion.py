@@ -37,7 +37,9 @@ def main(argv=None):
     from tifusion.surfel_fusion import SurfelFusion
     from tifusion.synth.scene import SynthOptions, generate
 
-    tifusion.init(args.arch)
+    import taichi as ti
+
+    tifusion.init(args.arch, log_level=ti.ERROR)
     w, h = (int(x) for x in args.size.split("x"))
     body = SMPLModel.builtin()
     out = pathlib.Path(tempfile.mkdtemp(prefix="tifusion_eval_")) / "seq"

@@ -86,8 +86,14 @@ more than ``redundant_count`` (48) surfels 0–``redundant_depth`` (3 mm) in fro
 the camera) with agreeing normals (dot ≥ 0.8). The redundant count is SurfelWarp's approximation
 through the index map: the surfels of the cells within ± ``redundant_window_px`` pixels (±8 cells)
 of its own cell, itself excluded; 48 is its 4 · 4 · 3 (three surfels a pixel over a 4 × 4-pixel
-window). As in SurfelWarp, a surfel fused in this frame is kept (``keep_observed``). Rows are then
-compacted (``Surfels.compact``, stable).
+window). A surfel is also removed when the sensor sees through it (a free-space violation, as
+ElasticFusion cleans its model): its live position projects to a pixel whose measured (filtered)
+depth lies more than ``free_space_margin`` (5 cm) behind it, and so do the four neighbouring
+pixels that have depth (so that a silhouette's mixed pixels never count). That is where a lost
+limb's surfels end up — hanging in the air the limb has left, the wall or the torso visible
+through them — and no other rule removes them before they are 30 frames old. Pixels without
+depth say nothing. As in SurfelWarp, a surfel fused in this frame is kept (``keep_observed``).
+Rows are then compacted (``Surfels.compact``, stable).
 
 Order of ``step(t)``: render, fuse, remove, append. Removal runs before the append so that the
 appended rows stay the last, contiguous block for ``GraphBuilder.grow``; new surfels have
@@ -123,9 +129,10 @@ PIX_DROPPED = 8     #: accepted, but the surfel container was full
 
 # Counters of the last calls (``SurfelFuser.stats``); each call resets its own.
 STAT_NAMES = ("matched", "candidates", "occupied", "grazing", "appended", "uncovered", "strained",
-              "dropped", "topology_nodes_dropped", "removed_unstable", "removed_redundant")
+              "dropped", "topology_nodes_dropped", "removed_unstable", "removed_redundant",
+              "removed_free_space")
 (_ST_MATCHED, _ST_CANDIDATES, _ST_OCCUPIED, _ST_GRAZING, _ST_APPENDED, _ST_UNCOVERED, _ST_STRAINED,
- _ST_DROPPED, _ST_TOPOLOGY, _ST_UNSTABLE, _ST_REDUNDANT) = range(len(STAT_NAMES))
+ _ST_DROPPED, _ST_TOPOLOGY, _ST_UNSTABLE, _ST_REDUNDANT, _ST_FREE_SPACE) = range(len(STAT_NAMES))
 
 # Pixels scanned serially by one thread of the append's prefix sum; chunk sums are scanned again
 # in groups of as many (640 × 480 pixels: 2400 chunks, 19 groups).
@@ -214,6 +221,11 @@ class FusionOptions:
 
     redundant_count: int = 48
     """A surfel with more than this many surfels in front of it is removed (SurfelWarp's 4·4·3)."""
+
+    free_space_margin: float = 0.05
+    """Metres. A surfel (not fused this frame) is removed when the measured depth at its pixel and
+    at its four neighbours with depth lies more than this behind it (module docstring); ≤ 0
+    disables the rule."""
 
     keep_observed: bool = True
     """A surfel fused in the current frame is never removed (SurfelWarp)."""
@@ -470,7 +482,7 @@ class SurfelFuser:
         self._kernel_mark_removal(int(t), int(o.unstable_age), float(o.unstable_confidence),
                                   int(bool(o.keep_observed)), int(o.redundant_window_px),
                                   float(o.redundant_depth), float(o.redundant_normal_dot),
-                                  int(o.redundant_count))
+                                  int(o.redundant_count), float(o.free_space_margin))
         self.surfels.compact(self.keep)
 
     def step(self, t: int) -> None:
@@ -498,6 +510,28 @@ class SurfelFuser:
                             float(o.strain_step), float(o.strain_max))
 
     # ------------------------------------------------------------------ device helpers
+
+    @ti.func
+    def _func_seen_through(self, p, margin):
+        """1 when the filtered depth at p's pixel, and at each of its 4 neighbours that has depth,
+        is more than ``margin`` (metres) behind p (p in the camera frame); 0 otherwise."""
+        f = self.frame
+        out = 0
+        if p[2] > 0.0:
+            uv = ti_project(p, f.intrinsics[None])
+            j = ti.cast(ti.round(uv[0]), ti.i32)
+            i = ti.cast(ti.round(uv[1]), ti.i32)
+            if i >= 1 and i < f.height - 1 and j >= 1 and j < f.width - 1:
+                zc = f.depth[i, j]
+                if zc > p[2] + margin:
+                    out = 1
+                    for k in ti.static(range(4)):
+                        ii = i + ti.static((1, -1, 0, 0)[k])
+                        jj = j + ti.static((0, 0, 1, -1)[k])
+                        z = f.depth[ii, jj]
+                        if z > 0.0 and z <= p[2] + margin:
+                            out = 0
+        return out
 
     @ti.func
     def _func_cell(self, p):
@@ -712,13 +746,14 @@ class SurfelFuser:
     @ti.kernel
     def _kernel_mark_removal(self, t: ti.i32, unstable_age: ti.i32, unstable_confidence: ti.f32,
                              keep_observed: ti.i32, window_px: ti.i32, redundant_depth: ti.f32,
-                             redundant_normal_dot: ti.f32, redundant_count: ti.i32):
-        """keep[i] = 0 for unstable or redundant live surfels (see the module docstring)."""
+                             redundant_normal_dot: ti.f32, redundant_count: ti.i32, free_margin: ti.f32):
+        """keep[i] = 0 for unstable, redundant or seen-through live surfels (module docstring)."""
         s = self.surfels
         f = self.frame
         S = ti.static(f.index_map_supersample)
         self._stats[_ST_UNSTABLE] = 0
         self._stats[_ST_REDUNDANT] = 0
+        self._stats[_ST_FREE_SPACE] = 0
         for i in range(s.capacity):
             if i < s.count[None]:
                 keep = 1
@@ -749,6 +784,9 @@ class SurfelFuser:
                             if front > redundant_count:
                                 keep = 0
                                 ti.atomic_add(self._stats[_ST_REDUNDANT], 1)
+                    if keep != 0 and free_margin > 0.0 and self._func_seen_through(_func_xyz(pc), free_margin):
+                        keep = 0
+                        ti.atomic_add(self._stats[_ST_FREE_SPACE], 1)
                 self.keep[i] = keep
 
     @ti.kernel

@@ -34,8 +34,10 @@ kernel's top-level loops run one after another on the device (one Python-side la
    turns away from the optical axis, capped at twice the facing value (|n_z| ≤ 0.5).
    (SurfelWarp's covariance loop also runs ``cy < y + halfsize``, a 6 × 6 sub-window; here the
    window is the same symmetric one as the centroid's.)
-3. foreground: with a mask uploaded, the foreground is the mask where depth is valid. Without
-   one, the candidates are pixels of valid depth up to ``foreground_far``; with
+3. foreground: with a mask uploaded, the foreground is the mask where depth is valid and no
+   farther than ``foreground_far`` (a sensor's silhouette pixels often read the background's
+   depth while a segmentation mask still calls them the person: the range test drops them;
+   set ``foreground_far`` beyond the scene to trust the mask alone). Without one, the candidates are pixels of valid depth up to ``foreground_far``; with
    ``foreground_largest_component`` the largest 4-connected component of them is kept, two
    neighbouring candidates being connected when their depths differ by at most
    ``foreground_depth_jump``. "Largest" rather than "nearest the camera": the nearest component
@@ -101,6 +103,10 @@ class PreprocessOptions:
     sigma_range_m: float = 0.03
     """Range σ of the bilateral filter, metres (30 mm; standard Gaussian)."""
 
+    vertex_source: str = "filtered"
+    """Depth the vertex map back-projects: "filtered" (SurfelWarp) or "raw" (the cropped,
+    clipped input; normals still come from the filtered depth). Module docstring, step 1."""
+
     depth_near: float = 0.4
     """Metres. Depth below this is no measurement (also below the sequence's depth_min)."""
 
@@ -126,7 +132,7 @@ class PreprocessOptions:
     grazing surfel at twice a facing one."""
 
     foreground_far: float = 3.0
-    """Metres. Without a mask, foreground candidates have valid depth up to this distance."""
+    """Metres. Foreground pixels have valid depth up to this distance (with a mask as well)."""
 
     foreground_largest_component: bool = True
     """Without a mask, keep only the largest connected component of the candidates; False keeps
@@ -151,6 +157,9 @@ class PreprocessOptions:
                 raise ValueError(f"PreprocessOptions.{name} must be finite and "
                                  f"{'>= 0' if allow_zero else '> 0'}, not {v!r}")
 
+        if self.vertex_source not in ("filtered", "raw"):
+            raise ValueError("PreprocessOptions.vertex_source must be 'filtered' or 'raw', not "
+                             f"{self.vertex_source!r}")
         whole("border_px", 0, 1 << 20)
         whole("bilateral_radius", 0, MAX_BILATERAL_RADIUS)
         whole("normal_radius", 1, MAX_NORMAL_RADIUS)
@@ -347,7 +356,7 @@ def _func_best_label(key):
 
 @ti.kernel
 def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32, depth_far: ti.f32,
-                       bl_radius: ti.i32, bl_space: ti.f32, bl_range: ti.f32,
+                       bl_radius: ti.i32, bl_space: ti.f32, bl_range: ti.f32, raw_vertex: ti.i32,
                        nr_radius: ti.i32, nr_min_count: ti.i32, nr_jump: ti.f32,
                        r_scale: ti.f32, r_min_nz: ti.f32,
                        fg_far: ti.f32, fg_components: ti.i32, fg_jump: ti.f32,
@@ -389,7 +398,8 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
         v = ti.Vector([0.0, 0.0, 0.0])
         level = PIXEL_EMPTY
         if zf > 0.0:
-            v = ti_backproject(ti.cast(j, ti.f32), ti.cast(i, ti.f32), zf, frame.intrinsics[None])
+            zv = zc if raw_vertex != 0 else zf
+            v = ti_backproject(ti.cast(j, ti.f32), ti.cast(i, ti.f32), zv, frame.intrinsics[None])
             level = PIXEL_VERTEX
             frame.n_valid[None] += 1
         frame.vertex[i, j] = v
@@ -398,7 +408,7 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
         cand = 0
         if zf > 0.0:
             if has_mask != 0:
-                cand = 1 if frame.mask_in[i, j] != 0 else 0
+                cand = 1 if (frame.mask_in[i, j] != 0 and zf <= fg_far) else 0
             elif zf <= fg_far:
                 cand = 1
         frame.foreground[i, j] = ti.cast(cand, ti.u8)
@@ -417,8 +427,9 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
         radius = 0.0
         level = ti.cast(frame.valid[i, j], ti.i32)
         if level != PIXEL_EMPTY:
-            vc = frame.vertex[i, j]
-            zc = vc[2]
+            # the fit runs on the filtered depth's back-projection (= the vertex map by default)
+            zc = frame.depth[i, j]
+            vc = ti_backproject(ti.cast(j, ti.f32), ti.cast(i, ti.f32), zc, k)
             cnt = 0
             s1 = ti.Vector([0.0, 0.0, 0.0])
             s2 = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -430,7 +441,7 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
                         if jj >= 0 and jj < W:
                             z = frame.depth[ii, jj]
                             if z > 0.0 and ti.abs(z - zc) <= nr_jump:
-                                d = frame.vertex[ii, jj] - vc   # offsets from the centre
+                                d = ti_backproject(ti.cast(jj, ti.f32), ti.cast(ii, ti.f32), z, k) - vc
                                 cnt += 1
                                 s1 += d
                                 s2 += ti.Vector([d[0] * d[0], d[0] * d[1], d[0] * d[2],
@@ -444,7 +455,7 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
                     if n.dot(vc) > 0.0:
                         n = -n
                     nrm = n
-                    radius = ti_surfel_radius(zc, n[2], pitch, r_scale, r_min_nz)
+                    radius = ti_surfel_radius(frame.vertex[i, j][2], n[2], pitch, r_scale, r_min_nz)
                     level = PIXEL_SURFEL
                     frame.n_surfel[None] += 1
         frame.normal[i, j] = nrm
@@ -496,7 +507,7 @@ def preprocess(frame: Frame, options: PreprocessOptions | None = None) -> None:
         raise ValueError("preprocess: the frame has no intrinsics (Frame.set_intrinsics)")
     _kernel_preprocess(frame, int(o.border_px), float(o.depth_near), float(o.depth_far),
                        int(o.bilateral_radius), 0.5 / float(o.sigma_space_px) ** 2,
-                       0.5 / float(o.sigma_range_m) ** 2,
+                       0.5 / float(o.sigma_range_m) ** 2, int(o.vertex_source == "raw"),
                        int(o.normal_radius), o.normal_min_count(), float(o.normal_depth_jump),
                        float(o.radius_scale), float(o.radius_min_normal_z),
                        float(o.foreground_far), int(bool(o.foreground_largest_component)),

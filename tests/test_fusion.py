@@ -676,6 +676,8 @@ def test_removal_of_redundant_surfels(rig, fuser):
     pos, normal = np.array(pos), np.array(normal)
     n = len(pos)
     rows = surfel_dict(pos, normal, conf=20.0, t_init=t - 5, t_obs=t - 1)
+    empty = np.zeros((H, W), bool)
+    load_maps(rig.frame, np.zeros((H, W, 3)), np.zeros((H, W, 3)), empty)   # no depth: no free-space rule
     rig.surfels.from_numpy(rows)
     full = rig.surfels.to_numpy()
     fuser.render_index_map()
@@ -700,6 +702,55 @@ def test_removal_of_redundant_surfels(rig, fuser):
 
     # observed this frame: kept whatever is in front of it
     rows["t_obs"][0] = t
+    rig.surfels.from_numpy(rows)
+    fuser.render_index_map()
+    fuser.remove_unstable_and_redundant(t)
+    assert rig.surfels.live_count() == n
+
+
+def test_removal_of_seen_through_surfels(rig, fuser):
+    """Free-space rule against numpy: a surfel not fused this frame goes when the depth at its
+    pixel and at its 4 neighbours with depth lies more than 5 cm behind it; pixels without depth
+    say nothing (a surfel over a hole stays), a neighbour at or in front of it keeps it (silhouette)."""
+    rng = np.random.default_rng(11)
+    t = 40
+    depth = np.zeros((H, W))
+    depth[:, W // 2:] = 2.0                                      # a wall on the right half
+    depth[50:70, 100:112] = 1.02                                 # a box in front of it
+    depth[20:30, 90:100] = 0.0                                   # a hole in the wall
+    valid = depth > 0
+    u, v = pixel_grid()
+    load_maps(rig.frame, rays(u, v) * depth[..., None], np.broadcast_to([0.0, 0.0, -1.0], (H, W, 3)), valid)
+    n = 3000
+    pi = rng.integers(0, H, n)
+    pj = rng.integers(0, W, n)
+    z = rng.uniform(0.6, 2.3, n)
+    z[:300] = 1.0                                                # many in front of the box's rim
+    pi[:300], pj[:300] = rng.integers(46, 74, 300), rng.integers(96, 116, 300)
+    pos = rays(pj + rng.uniform(-0.3, 0.3, n), pi + rng.uniform(-0.3, 0.3, n)) * z[:, None]
+    t_obs = np.where(rng.uniform(size=n) < 0.1, t, t - 1)
+    rows = surfel_dict(pos, np.broadcast_to([0.0, 0.0, -1.0], (n, 3)), conf=20.0, t_init=t - 5, t_obs=t_obs)
+    fuser.options = FusionOptions(redundant_window_px=-1)
+    rig.surfels.from_numpy(rows)
+    fuser.render_index_map()
+    fuser.remove_unstable_and_redundant(t)
+
+    p32 = pos.astype(np.float32).astype(np.float64)
+    zz = p32[:, 2]
+    seen = (pi >= 1) & (pi < H - 1) & (pj >= 1) & (pj < W - 1)
+    seen &= depth[pi, pj] > zz + 0.05
+    for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        zn = depth[np.clip(pi + di, 0, H - 1), np.clip(pj + dj, 0, W - 1)]
+        seen &= ~((zn > 0) & (zn <= zz + 0.05))
+    ambiguous = np.abs(depth[pi, pj] - (zz + 0.05)) < AMBIGUOUS_M
+    assert not ambiguous.any()
+    keep = ~seen | (t_obs == t)
+    assert 300 < (~keep).sum() < n - 300 and (seen & (t_obs == t)).any()
+    assert (keep & (depth[pi, pj] == 0) & (zz < 1.5)).any()         # over a hole: kept
+    got = rig.surfels.to_numpy()
+    np.testing.assert_array_equal(got["live_pos_conf"], rows["live_pos_conf"][keep])
+    assert fuser.stats()["removed_free_space"] == (~keep).sum()
+    fuser.options = FusionOptions(free_space_margin=0.0)           # disabled: all stay
     rig.surfels.from_numpy(rows)
     fuser.render_index_map()
     fuser.remove_unstable_and_redundant(t)
