@@ -63,7 +63,8 @@ def main(argv=None):
             means.append(d.mean())
             print(f"{t:5d} {info['surfels']:8d} {info['nodes']:6d} {d.mean():8.2f} {np.median(d):7.2f} "
                   f"{np.percentile(d, 95):7.2f}", flush=True)
-    print(f"mean over reports {np.mean(means):.2f} mm; last {means[-1]:.2f} mm")
+    print(f"mean over reports {np.mean(means):.2f} mm; last {means[-1]:.2f} mm; reinitialisations "
+          f"{fusion.reinit_log}")
     return 0
 
 

@@ -103,9 +103,6 @@ class PreprocessOptions:
     sigma_range_m: float = 0.03
     """Range σ of the bilateral filter, metres (30 mm; standard Gaussian)."""
 
-    vertex_source: str = "filtered"
-    """Depth the vertex map back-projects: "filtered" (SurfelWarp) or "raw" (the cropped,
-    clipped input; normals still come from the filtered depth). Module docstring, step 1."""
 
     depth_near: float = 0.4
     """Metres. Depth below this is no measurement (also below the sequence's depth_min)."""
@@ -157,9 +154,6 @@ class PreprocessOptions:
                 raise ValueError(f"PreprocessOptions.{name} must be finite and "
                                  f"{'>= 0' if allow_zero else '> 0'}, not {v!r}")
 
-        if self.vertex_source not in ("filtered", "raw"):
-            raise ValueError("PreprocessOptions.vertex_source must be 'filtered' or 'raw', not "
-                             f"{self.vertex_source!r}")
         whole("border_px", 0, 1 << 20)
         whole("bilateral_radius", 0, MAX_BILATERAL_RADIUS)
         whole("normal_radius", 1, MAX_NORMAL_RADIUS)
@@ -356,7 +350,7 @@ def _func_best_label(key):
 
 @ti.kernel
 def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32, depth_far: ti.f32,
-                       bl_radius: ti.i32, bl_space: ti.f32, bl_range: ti.f32, raw_vertex: ti.i32,
+                       bl_radius: ti.i32, bl_space: ti.f32, bl_range: ti.f32,
                        nr_radius: ti.i32, nr_min_count: ti.i32, nr_jump: ti.f32,
                        r_scale: ti.f32, r_min_nz: ti.f32,
                        fg_far: ti.f32, fg_components: ti.i32, fg_jump: ti.f32,
@@ -398,8 +392,7 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
         v = ti.Vector([0.0, 0.0, 0.0])
         level = PIXEL_EMPTY
         if zf > 0.0:
-            zv = zc if raw_vertex != 0 else zf
-            v = ti_backproject(ti.cast(j, ti.f32), ti.cast(i, ti.f32), zv, frame.intrinsics[None])
+            v = ti_backproject(ti.cast(j, ti.f32), ti.cast(i, ti.f32), zf, frame.intrinsics[None])
             level = PIXEL_VERTEX
             frame.n_valid[None] += 1
         frame.vertex[i, j] = v
@@ -427,9 +420,8 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
         radius = 0.0
         level = ti.cast(frame.valid[i, j], ti.i32)
         if level != PIXEL_EMPTY:
-            # the fit runs on the filtered depth's back-projection (= the vertex map by default)
-            zc = frame.depth[i, j]
-            vc = ti_backproject(ti.cast(j, ti.f32), ti.cast(i, ti.f32), zc, k)
+            vc = frame.vertex[i, j]
+            zc = vc[2]
             cnt = 0
             s1 = ti.Vector([0.0, 0.0, 0.0])
             s2 = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -441,7 +433,7 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
                         if jj >= 0 and jj < W:
                             z = frame.depth[ii, jj]
                             if z > 0.0 and ti.abs(z - zc) <= nr_jump:
-                                d = ti_backproject(ti.cast(jj, ti.f32), ti.cast(ii, ti.f32), z, k) - vc
+                                d = frame.vertex[ii, jj] - vc   # offsets from the centre
                                 cnt += 1
                                 s1 += d
                                 s2 += ti.Vector([d[0] * d[0], d[0] * d[1], d[0] * d[2],
@@ -455,7 +447,7 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
                     if n.dot(vc) > 0.0:
                         n = -n
                     nrm = n
-                    radius = ti_surfel_radius(frame.vertex[i, j][2], n[2], pitch, r_scale, r_min_nz)
+                    radius = ti_surfel_radius(zc, n[2], pitch, r_scale, r_min_nz)
                     level = PIXEL_SURFEL
                     frame.n_surfel[None] += 1
         frame.normal[i, j] = nrm
@@ -507,7 +499,7 @@ def preprocess(frame: Frame, options: PreprocessOptions | None = None) -> None:
         raise ValueError("preprocess: the frame has no intrinsics (Frame.set_intrinsics)")
     _kernel_preprocess(frame, int(o.border_px), float(o.depth_near), float(o.depth_far),
                        int(o.bilateral_radius), 0.5 / float(o.sigma_space_px) ** 2,
-                       0.5 / float(o.sigma_range_m) ** 2, int(o.vertex_source == "raw"),
+                       0.5 / float(o.sigma_range_m) ** 2,
                        int(o.normal_radius), o.normal_min_count(), float(o.normal_depth_jump),
                        float(o.radius_scale), float(o.radius_min_normal_z),
                        float(o.foreground_far), int(bool(o.foreground_largest_component)),

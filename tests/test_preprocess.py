@@ -404,25 +404,6 @@ def test_vertex_map_is_backprojection(frames, size):
     assert np.abs(ref[..., :2]).max() > 0.3
 
 
-def test_raw_vertex_source_keeps_the_filtered_normals(frames, size):
-    """vertex_source="raw": the vertex map back-projects the cropped, clipped input depth, while
-    the normals, radii' slant and validity are those of the filtered run."""
-    cam = CAMERAS[size]
-    scene = noisy_scene(cam, np.random.default_rng(7))
-    filt = run(frames[size], scene, PreprocessOptions(border_px=4))
-    raw = run(frames[size], scene, PreprocessOptions(border_px=4, vertex_source="raw"))
-    ref = ref_vertex(np.where(filt["depth"] > 0, scene, 0.0), cam)     # valid = in band and range
-    assert np.abs(raw["vertex"] - ref).max() <= TOL_F32 * np.abs(ref).max()
-    assert np.abs(raw["vertex"] - filt["vertex"]).max() > 1e-3          # the noise is not filtered out
-    assert np.array_equal(raw["valid"], filt["valid"]) and np.array_equal(raw["depth"], filt["depth"])
-    assert np.array_equal(raw["normal"], filt["normal"])
-    has = raw["valid"] == PIXEL_SURFEL
-    scale = raw["vertex"][has][:, 2] / filt["vertex"][has][:, 2]       # radius ∝ the vertex depth
-    assert np.allclose(raw["radius"][has], filt["radius"][has] * scale, rtol=1e-5)
-    with pytest.raises(ValueError, match="vertex_source"):
-        PreprocessOptions(vertex_source="smoothed").validate()
-
-
 def test_normals_match_numpy_pca(frames, size):
     cam = CAMERAS[size]
     opts = PreprocessOptions(border_px=4)

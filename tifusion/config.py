@@ -71,6 +71,39 @@ class PipelineOptions:
     keeps the surfels observed in the current frame, makes their live positions the new
     reference and resamples the graph with identity transforms."""
 
+    reinit_unexplained: float = 0.02
+    """Unitless. Tracking-quality trigger: a reinitialisation also happens when more than this
+    fraction of the frame's foreground measurements are left unexplained by the model (neither
+    fused into a surfel nor covered by one: ``SurfelFuser``'s candidates) — the mark of a lost
+    part, whose new place finds no surfel and often no node. ≤ 0 turns the trigger off. Measured
+    on the synthetic sequences at 320x240: a slow squat stays below 0.01, a waving forearm that
+    outruns the 3 cm correspondence gate reaches 0.02 within 10 frames of being lost."""
+
+    reinit_min_gap: int = 10
+    """Frames. The quality trigger waits at least this long after the previous reinitialisation."""
+
+    solver_min_confidence: float = 0.0
+    """Observations. From frame ``solver_confident_after`` on, only surfels with at least this
+    confidence enter the warp solver's data term (SurfelWarp: 10 after the first frames). Off
+    (0) by default: measured on the slow synthetic squat at 320x240 without noise, gating at 10
+    after frame 30 raised the frame-59 error from 1.62 to 3.26 mm — right after a
+    reinitialisation the surfels that fill in the revealed surface are the new ones."""
+
+    solver_confident_after: int = 30
+    """Frames. Until then every surfel enters the data term (the model has not been seen often
+    enough to tell confident surfels from new ones)."""
+
+    def validate(self) -> "PipelineOptions":
+        for name in ("reinit_every", "reinit_min_gap", "solver_confident_after"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 0:
+                raise ValueError(f"PipelineOptions.{name} must be an integer >= 0, not {v!r}")
+        for name in ("reinit_unexplained", "solver_min_confidence"):
+            v = getattr(self, name)
+            if v != v or v in (float("inf"), float("-inf")):
+                raise ValueError(f"PipelineOptions.{name} must be finite, not {v!r}")
+        return self
+
 
 class Config:
     """The whole pipeline configuration: one options object per section, attribute access."""

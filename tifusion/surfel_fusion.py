@@ -11,10 +11,16 @@ Per frame (ALGORITHM.md §3.1–3.3), each step a few kernel launches on the con
 4. the non-rigid Gauss–Newton solve of the node twists (``solvers.warp_solver``, when present);
 5. fusion: index map, association, fusion, removal, append (``solvers.fusion``);
 6. graph growth over the appended surfels, new nodes taking the blended warp of the nodes
-   around them, then the appended surfels' node neighbours.
+   around them, then the appended surfels' node neighbours;
+7. reinitialisation (``reinitialise``) when ``pipeline.reinit_every`` frames have passed since
+   the last one, or when the tracking-quality trigger fires: more than
+   ``pipeline.reinit_unexplained`` of the frame's foreground measurements were neither fused
+   nor covered by the model (a lost part), at least ``pipeline.reinit_min_gap`` frames after
+   the previous one. ``reinit_log`` lists them.
 
 Python only orchestrates: no loop over elements, and host reads are the few counts the
-graph-growth step needs (documented there).
+graph-growth step needs (documented there), the per-frame counts of the returned dict and, with
+the quality trigger on, the fusion counters (one small read).
 """
 
 import logging
@@ -120,6 +126,12 @@ class SurfelFusion:
         self.t = 0
         self._built = False
         self.timings = []
+        #: (frame, reason) of every reinitialisation: reason "periodic" or "quality".
+        self.reinit_log = []
+        #: fraction of the last frame's foreground measurements the model left unexplained
+        #: (read only while the quality trigger is on).
+        self.unexplained = 0.0
+        self._last_reinit = 0
 
     # ---- construction ----------------------------------------------------------------------
     def _build(self, intr):
@@ -197,7 +209,7 @@ class SurfelFusion:
             tm["rigid_icp"] = time.perf_counter() - t1
             if self.solver is not None:
                 t2 = time.perf_counter()
-                self.solver.solve()
+                self.solver.solve(self._solver_options())
                 sync()
                 tm["warp_solve"] = time.perf_counter() - t2
             t3 = time.perf_counter()
@@ -217,21 +229,58 @@ class SurfelFusion:
                 warp_nodes(self.graph.ref_pos, self.graph.dq, self.graph.live_pos, 0, m)
             sync()
             tm["graph"] = time.perf_counter() - t4
-            every = self.config.pipeline.reinit_every
-            if every and self.t % every == 0:
+            reason = self._reinit_reason()
+            if reason:
                 t5 = time.perf_counter()
-                self.reinitialise()
+                self.reinitialise(reason)
                 sync()
                 tm["reinit"] = time.perf_counter() - t5
         ti.sync()
         tm["total"] = time.perf_counter() - t0
         out = {k: 1e3 * v for k, v in tm.items()}
-        out.update(frame=self.t, surfels=self.surfels.live_count(), nodes=self.graph.node_count())
+        out.update(frame=self.t, surfels=self.surfels.live_count(), nodes=self.graph.node_count(),
+                   dropped_surfels=int(self.surfels.dropped[None]), dropped_nodes=int(self.graph.dropped[None]))
+        for key, what, cap in (("dropped_surfels", "surfels", self.config.capacity.surfels),
+                               ("dropped_nodes", "nodes", self.config.capacity.nodes)):
+            before = self.timings[-1][key] if self.timings else 0
+            if out[key] > before:
+                log.warning("frame %d: %d new %s did not fit the capacity of %d and were dropped "
+                            "(capacity.%s; %d dropped so far)", self.t, out[key] - before, what, cap, what,
+                            out[key])
+        if self.reinit_log and self.reinit_log[-1][0] == self.t:
+            out["reinit_reason"] = self.reinit_log[-1][1]
         self.timings.append(out)
         self.t += 1
         return out
 
-    def reinitialise(self) -> None:
+    def _solver_options(self):
+        """The warp solver's options for this frame: SurfelWarp's confidence gate from
+        ``solver_confident_after`` on."""
+        p = self.config.pipeline
+        o = self.config.warp_solver
+        if self.t >= p.solver_confident_after and o.min_confidence < p.solver_min_confidence:
+            import dataclasses
+
+            o = dataclasses.replace(o, min_confidence=float(p.solver_min_confidence))
+        return o
+
+    def _reinit_reason(self) -> str:
+        """"periodic" when ``reinit_every`` frames have passed since the last reinitialisation,
+        "quality" when the unexplained fraction of this frame's foreground measurements exceeds
+        ``reinit_unexplained`` (one host read of the fusion counters), else ""."""
+        p = self.config.pipeline
+        since = self.t - self._last_reinit
+        if p.reinit_every and since >= p.reinit_every:
+            return "periodic"
+        if p.reinit_unexplained > 0.0:
+            st = self.fuser.stats()
+            seen = st["matched"] + st["occupied"] + st["grazing"] + st["candidates"]
+            self.unexplained = st["candidates"] / seen if seen else 0.0
+            if since >= p.reinit_min_gap and self.unexplained > p.reinit_unexplained:
+                return "quality"
+        return ""
+
+    def reinitialise(self, reason: str = "requested") -> None:
         """SurfelWarp's periodic reinitialisation (ALGORITHM.md §3.3): keep the surfels observed
         in the current frame, reset S_ref to their live positions, add the frame's pixels the old
         graph left uncovered, resample the graph from all of them with identity transforms and
@@ -243,6 +292,8 @@ class SurfelFusion:
         self.builder.initialise()
         self._rewarp()
         self.reinitialisations = getattr(self, "reinitialisations", 0) + 1
+        self.reinit_log.append((self.t, reason))
+        self._last_reinit = self.t
 
     def run(self, sequence, callback=None, max_frames=None):
         """Process every frame of a ``tifusion.io`` sequence (prefetched); returns the timings."""
