@@ -64,8 +64,11 @@ the atomics, and is the next step if it shows in the profile.
 
 Device side and launches. Per Gauss–Newton iteration: ``clear``/``zero_values`` (1), the
 linearisation (1: correspondences, both terms' energies, rhs and blocks as top-level loops of
-one kernel), PCG (1 set-up + ``pcg_iterations`` + 1 finish, the matrix inlined into PCG's kernels)
-and the twist update (1). After the loop: one more linearisation for the final energy (no
+one kernel), PCG's set-up with its first iterations (1), the remaining iterations in launches of
+``pcg_unroll`` (constructor; on CUDA all of them go into the first launch) and the copy of the
+solution with the twist update (1): three launches a step on CUDA, where each Python-side launch
+costs tens of microseconds and a top-level loop inside one a few; 12 on the CPU with the
+default 10 PCG iterations (unrolled copies cost compilation time there and buy nothing). After the loop: one more linearisation for the final energy (no
 assembly) and one kernel that re-warps the live surfels and nodes with the final transforms.
 The Python loop only launches kernels; the one host read is the report at the end. (PCG is
 driven through ``PCGSolver``'s fused kernels rather than ``PCGSolver.solve``, which ends with a
@@ -319,10 +322,14 @@ class WarpSolver:
             included) per node of graph capacity; a node has its diagonal, its graph edges and
             the nodes it shares surfels with (≈ 8–12 pairs per node on a surface).
         history_capacity: energies kept per solve (at least gn_iterations + 1).
+        pcg_unroll: PCG iterations compiled into one launch. None: all of them on CUDA (a
+            launch from Python costs tens of µs there, a loop inside one a few), 1 on the CPU
+            (where launches are cheap and each unrolled copy adds seconds of compilation per
+            solver instance).
     """
 
     def __init__(self, surfels, graph, frame, options: WarpSolverOptions | None = None,
-                 pairs_per_node: int = 32, history_capacity: int = 64):
+                 pairs_per_node: int = 32, history_capacity: int = 64, pcg_unroll: int | None = None):
         _require_taichi()
         if int(pairs_per_node) < 1:
             raise ValueError(f"WarpSolver: pairs_per_node must be >= 1, not {pairs_per_node}")
@@ -333,6 +340,12 @@ class WarpSolver:
         self.frame = frame
         self.options = (options or WarpSolverOptions()).validate()
         self.history_capacity = int(history_capacity)
+        if pcg_unroll is None:
+            pcg_unroll = 0 if _ti_impl.current_cfg().arch == ti.cuda else 1
+        elif int(pcg_unroll) < 1:
+            raise ValueError(f"WarpSolver: pcg_unroll must be >= 1 or None, not {pcg_unroll}")
+        #: PCG iterations per launch (0: all of a step's).
+        self.pcg_unroll = int(pcg_unroll)
         self.last_result: WarpSolverResult | None = None
         n_cap = graph.capacity
         s_cap = surfels.capacity
@@ -561,14 +574,49 @@ class WarpSolver:
         if assemble != 0:
             self.dropped_blocks[None] += self.matrix.dropped[None]
 
+    @ti.func
+    def _func_pcg_iterations(self, lam, tol2, n: ti.template()):
+        """``n`` PCG iterations on ``matrix``, unrolled (each a no-op once converged)."""
+        for _ in ti.static(range(n)):
+            self.matrix.apply_func(self.pcg.p, self.pcg.Ap, self.pcg.active)
+            self.pcg._func_update(lam, tol2, 1)
+
     @ti.kernel
-    def _kernel_apply_twists(self):
-        """q̂_k ← normalise(dq_from_twist(ξ_k) q̂_k) for the live nodes."""
+    def _kernel_step_begin(self, lam: ti.f64, tol2: ti.f64, n: ti.template()):
+        """PCG set-up (cold start, block-Jacobi preconditioner) and its first ``n`` iterations."""
+        self.pcg._func_load(self.matrix.n_rows, self.rhs, self.twist, 0)
+        self.matrix.diagonal_blocks_func(self.pcg.diag)
+        self.pcg._func_start(lam, tol2)
+        self._func_pcg_iterations(lam, tol2, n)
+
+    @ti.kernel
+    def _kernel_step_iterate(self, lam: ti.f64, tol2: ti.f64, n: ti.template()):
+        """``n`` more PCG iterations."""
+        self._func_pcg_iterations(lam, tol2, n)
+
+    @ti.kernel
+    def _kernel_step_end(self):
+        """The PCG solution into ``twist``, then q̂_k ← normalise(dq_from_twist(ξ_k) q̂_k)."""
+        for i in range(self.pcg.n[None]):
+            self.twist[i] = ti.cast(self.pcg.x[i], ti.f32)
         G = self.graph
         for k in range(G.capacity):
             if k < G.count[None]:
                 G.dq[k] = ti_dq_normalize(ti_dq_mul(ti_dq_from_twist(self.twist[k]), G.dq[k]))
         self.iterations[None] += 1
+
+    def _step(self, o: "WarpSolverOptions") -> None:
+        """One Gauss–Newton step after the linearisation: PCG in launches of ``pcg_unroll``
+        iterations, then the update. Launches only."""
+        lam, tol2, n = float(o.damping), float(o.pcg_tolerance) ** 2, int(o.pcg_iterations)
+        u = max(1, min(self.pcg_unroll or n, n)) if n else 0
+        self._kernel_step_begin(lam, tol2, u)
+        done = u
+        while done < n:
+            k = min(u, n - done)
+            self._kernel_step_iterate(lam, tol2, k)
+            done += k
+        self._kernel_step_end()
 
     @ti.kernel
     def _kernel_finish(self):
@@ -632,16 +680,6 @@ class WarpSolver:
                                float(o.lambda_reg), float(o.robust_sigma), float(o.max_distance),
                                float(o.min_normal_dot), float(o.min_confidence), int(bool(o.only_foreground)))
 
-    def _solve_step(self, o: WarpSolverOptions) -> None:
-        """PCG on the assembled system into ``twist``: PCGSolver's fused set-up, iteration and
-        finish kernels, without ``PCGSolver.solve``'s closing host read."""
-        lam = float(o.damping)
-        tol2 = float(o.pcg_tolerance) ** 2
-        self.pcg._kernel_begin_fused(self.matrix, self.rhs, self.twist, 0, lam, tol2)
-        for _ in range(int(o.pcg_iterations)):               # launches only, no host read
-            self.pcg._kernel_iterate_fused(self.matrix, lam, tol2, 1)
-        self.pcg._kernel_finish(self.twist)
-
     def linearize(self, options: WarpSolverOptions | None = None) -> None:
         """Assemble JᵀWJ (``matrix``) and −JᵀWr (``rhs``) at the current transforms, without a step.
 
@@ -671,8 +709,7 @@ class WarpSolver:
             else:
                 self.matrix.zero_values()
             self._linearize(o, it, True)
-            self._solve_step(o)
-            self._kernel_apply_twists()
+            self._step(o)
         self._linearize(o, n_gn, False)                       # the final state's energy
         self._kernel_finish()
         r = self.report.to_numpy()                            # the one host read

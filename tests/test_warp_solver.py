@@ -574,3 +574,22 @@ def test_rigid_motion_recovered(containers, terrain):
     assert start.max() >= 15.0
     assert ang.max() <= TOL_RIGID_DEG, ang.max()
     assert dist.max() <= TOL_RIGID_MM, dist.max()
+
+
+def test_unrolled_pcg_launches_match_single_iterations(containers, hinge):
+    """``pcg_unroll`` only groups PCG iterations into launches: 4 iterations as 1 + 1 + 1 + 1
+    launches (the CPU default; all in one on CUDA) and as 2 + 2 give the same transforms, to float32
+    rounding (the order of the atomic sums differs between runs)."""
+    c = containers
+    o = WarpSolverOptions(gn_iterations=2, pcg_iterations=4, lambda_reg=2.3)
+    n = len(hinge["nodes"])
+    out = []
+    assert c.solver.pcg_unroll in (0, 1)                         # CUDA: all in one; CPU: one each
+    for solver in (c.solver, WarpSolver(c.surfels, c.graph, c.frame, pcg_unroll=2)):
+        load(c.surfels, c.graph, c.frame, hinge, identity_dq(n))
+        solver.solve(o)
+        out.append((c.graph.to_numpy()["dq"].astype(np.float64), solver.energy_history()))
+    assert np.abs(out[0][0] - out[1][0]).max() <= TOL_F32
+    assert np.allclose(out[0][1], out[1][1], rtol=1e-4) and out[0][1][-1] < out[0][1][0]
+    with pytest.raises(ValueError, match="pcg_unroll"):
+        WarpSolver(c.surfels, c.graph, c.frame, pcg_unroll=0)
