@@ -657,7 +657,7 @@ class SurfelFuser:
         f = self.frame
         for I in ti.grouped(self.depth_key):
             self.depth_key[I] = ti.i64(_EMPTY_KEY)
-        for i in range(s.capacity):
+        for i in range(ti.min(s.count[None], s.capacity)):
             if i < s.count[None]:
                 p = _func_xyz(s.live_pos_conf[i])
                 cell = self._func_cell(p)
@@ -754,7 +754,7 @@ class SurfelFuser:
         self._stats[_ST_UNSTABLE] = 0
         self._stats[_ST_REDUNDANT] = 0
         self._stats[_ST_FREE_SPACE] = 0
-        for i in range(s.capacity):
+        for i in range(ti.min(s.count[None], s.capacity)):
             if i < s.count[None]:
                 keep = 1
                 if keep_observed == 0 or s.t_obs[i] != t:
@@ -808,7 +808,7 @@ class SurfelFuser:
             s.count[None] = 0
             s.dropped[None] = 0
         # 1. the live graph
-        for k in range(g.capacity):
+        for k in range(ti.min(g.count[None], g.capacity)):
             if mode == _MODE_CANDIDATES and refresh_live_nodes != 0 and k < g.count[None]:
                 g.live_pos[k] = ti_dq_transform_point(g.dq[k], g.ref_pos[k])
         # 2. which pixels are appended
