@@ -269,10 +269,69 @@ def add_config_parser(subparsers) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
+# tifusion reconstruct
+
+
+def _parse_frames(text):
+    if text is None:
+        return None
+    try:
+        a, b = text.split(":")
+        start = int(a) if a else 0
+        stop = int(b) if b else None
+    except ValueError:
+        raise UsageError(f"--frames must look like A:B (frame indices, B exclusive), got {text!r}") from None
+    return (start, stop) if stop is not None else slice(start, None)
+
+
+def _load_config(args):
+    from .config import Config, ConfigError
+
+    try:
+        cfg = Config.load(args.config) if args.config else Config()
+        for item in args.set or []:
+            if "=" not in item:
+                raise UsageError(f"--set expects section.key=value, got {item!r}")
+            key, value = item.split("=", 1)
+            cfg.set(key.strip(), value.strip())
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    return cfg
+
+
+def _cmd_reconstruct(args) -> int:
+    from .reconstruct import format_summary, reconstruct
+
+    cfg = _load_config(args)
+    summary = reconstruct(args.sequence, args.out, cfg, arch=args.arch, frames=_parse_frames(args.frames),
+                          on_bad_frame=args.on_bad_frame, progress=not args.quiet)
+    print(format_summary(summary))
+    print(f"outputs in {args.out}")
+    return 0
+
+
+def add_reconstruct_parser(subparsers) -> None:
+    p = subparsers.add_parser("reconstruct", help="fuse a depth sequence into a surfel model",
+                              description="Track and fuse a depth (RGB-D or depth-only) sequence into a "
+                                          "warped surfel model; writes surfels_ref.ply, "
+                                          "surfels_live_final.ply, timings.json, run.json and run.log.")
+    p.add_argument("sequence", help="a sequence folder (tifusion, TUM or VolumeDeform layout)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
+    p.add_argument("--config", default=None, help="a TOML configuration file (tifusion config --dump)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="a configuration override")
+    p.add_argument("--frames", default=None, metavar="A:B", help="frame indices A (inclusive) to B (exclusive)")
+    p.add_argument("--on-bad-frame", default="skip", choices=["skip", "raise"],
+                   help="skip and list bad frames (default), or stop at the first")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=_cmd_reconstruct)
+
+
+# ----------------------------------------------------------------------------------------------
 # Entry point
 
 #: One ``add_parser(subparsers)`` function per top-level command, in help order.
-COMMANDS = [add_body_parser, add_synth_parser, add_config_parser]
+COMMANDS = [add_body_parser, add_synth_parser, add_reconstruct_parser, add_config_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -93,7 +93,15 @@ class PipelineOptions:
     """Frames. Until then every surfel enters the data term (the model has not been seen often
     enough to tell confident surfels from new ones)."""
 
+    min_foreground_fraction: float = 0.005
+    """Unitless. A frame whose foreground (after preprocessing) covers less of the image than
+    this is skipped with a logged warning (no person in view, a blank or cut-off frame): the
+    model is left as it was. 0.005 = 1536 pixels at 640x480."""
+
     def validate(self) -> "PipelineOptions":
+        if not 0.0 <= self.min_foreground_fraction < 1.0:
+            raise ValueError("PipelineOptions.min_foreground_fraction must be in [0, 1), not "
+                             f"{self.min_foreground_fraction!r}")
         for name in ("reinit_every", "reinit_min_gap", "solver_confident_after"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 0:

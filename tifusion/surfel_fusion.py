@@ -132,6 +132,8 @@ class SurfelFusion:
         #: (read only while the quality trigger is on).
         self.unexplained = 0.0
         self._last_reinit = 0
+        #: (frame index, reason) of the frames ``process`` skipped (too little foreground).
+        self.skipped = []
 
     # ---- construction ----------------------------------------------------------------------
     def _build(self, intr):
@@ -178,7 +180,11 @@ class SurfelFusion:
             warp_nodes(g.ref_pos, g.dq, g.live_pos, 0, m)
 
     def process(self, frame) -> dict:
-        """Advance one frame; returns a dict of per-stage milliseconds and counts."""
+        """Advance one frame; returns a dict of per-stage milliseconds and counts.
+
+        A frame with too little foreground (``pipeline.min_foreground_fraction``) leaves the
+        model as it was: the dict then has ``skipped`` (the reason), and ``self.skipped`` lists it.
+        """
         from tifusion.solvers.preprocess import preprocess
 
         if not self._built:
@@ -192,6 +198,17 @@ class SurfelFusion:
         preprocess(self.frame, self.config.preprocess)
         sync()
         tm["preprocess"] = time.perf_counter() - t0
+        fg = int(self.frame.n_foreground[None])
+        need = self.config.pipeline.min_foreground_fraction * self.frame.height * self.frame.width
+        if fg < max(need, 1.0):
+            reason = (f"{getattr(frame, 'source', None) or 'frame'}: only {fg} foreground pixels "
+                      f"(< {self.config.pipeline.min_foreground_fraction:g} of the image): no person in view")
+            log.warning("skipped frame %s: %s", getattr(frame, "index", "?"), reason)
+            self.skipped.append((getattr(frame, "index", None), reason))
+            out = {"preprocess": 1e3 * tm["preprocess"], "total": 1e3 * (time.perf_counter() - t0),
+                   "frame": self.t, "skipped": reason, "surfels": self.surfels.live_count(),
+                   "nodes": self.graph.node_count()}
+            return out
         if self.t == 0:
             t1 = time.perf_counter()
             self.fuser.first_frame(0)

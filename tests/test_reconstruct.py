@@ -1,0 +1,85 @@
+"""``tifusion reconstruct`` end to end on a small synthetic sequence with bad frames (in process)."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from tifusion import cli
+from tifusion.io.png import encode_png
+from tifusion.reconstruct import PLY_PROPERTIES, surfels_ply_bytes
+from tifusion.synth.scene import SynthOptions, generate
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """8 frames at 160x120 (the sizes and capacities of test_surfel_fusion's runs): frame 3's
+    depth PNG truncated, frame 5's all zero, frame 6's 8-bit."""
+    root = tmp_path_factory.mktemp("reconstruct")
+    seq = root / "seq"
+    generate(seq, SynthOptions(frames=8, width=160, height=120, motion="wave", noise="none", clothes=False,
+                               object=False, seed=5), progress=False)
+    d = seq / "depth"
+    b = (d / "000003.png").read_bytes()
+    (d / "000003.png").write_bytes(b[: len(b) // 2])
+    (d / "000005.png").write_bytes(encode_png(np.zeros((120, 160), np.uint16)))
+    (d / "000006.png").write_bytes(encode_png(np.full((120, 160), 200, np.uint8)))
+    out = root / "out"
+    status = cli.main(["reconstruct", str(seq), "--out", str(out), "--arch", "cpu", "--quiet",
+                       "--set", "capacity.surfels=40000", "--set", "capacity.nodes=2048"])
+    return status, seq, out
+
+
+def test_outputs_exist_and_parse(run):
+    status, seq, out = run
+    assert status == 0
+    summary = json.loads((out / "run.json").read_text())
+    timings = json.loads((out / "timings.json").read_text())
+    skipped = {s["index"]: s["reason"] for s in summary["skipped"]}
+    assert set(skipped) == {3, 5, 6}, skipped
+    assert "truncated" in skipped[3] and "foreground" in skipped[5] and "000006.png" in skipped[6]
+    assert summary["frames_processed"] == 5 and len(timings) == 6      # frame 5 was read, then skipped
+    assert summary["surfels"] > 500 and summary["nodes"] > 20
+    assert summary["config"]["capacity"]["surfels"] == 40000
+    log = (out / "run.log").read_text()
+    assert "skipped" in log and "done" in log
+    for name in ("surfels_ref.ply", "surfels_live_final.ply"):
+        cloud = trimesh.load(out / name)
+        assert len(cloud.vertices) == summary["surfels"]
+        assert np.isfinite(cloud.vertices).all()
+        assert 1.5 < np.median(cloud.vertices[:, 2]) < 3.5                 # the body, 2.6 m away
+        raw = cloud.metadata["_ply_raw"]["vertex"]["data"]
+        assert set(n for n, _ in PLY_PROPERTIES) <= set(raw.dtype.names)
+        nrm = np.stack([raw["nx"], raw["ny"], raw["nz"]], -1)
+        assert np.allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-3)
+        assert (raw["confidence"] >= 1).all() and (raw["radius"] > 0).all()
+
+
+def test_ply_writer_round_trip():
+    rng = np.random.default_rng(0)
+    n = 50
+    pos = rng.normal(size=(n, 3))
+    nrm = rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    col = rng.integers(0, 256, (n, 3))
+    data = surfels_ply_bytes(pos, nrm, col, rng.uniform(1, 9, n), rng.uniform(1e-3, 5e-3, n))
+    body = data[data.index(b"end_header\n") + len(b"end_header\n"):]
+    rec = np.frombuffer(body, dtype=[(k, t) for k, t in PLY_PROPERTIES])
+    assert np.allclose(np.stack([rec["x"], rec["y"], rec["z"]], -1), pos, atol=1e-6)
+    assert np.array_equal(np.stack([rec["red"], rec["green"], rec["blue"]], -1), col)
+    with pytest.raises(ValueError, match="non-finite"):
+        surfels_ply_bytes(np.full((1, 3), np.nan), nrm[:1], col[:1], [1.0], [1e-3])
+
+
+def test_bad_arguments_give_one_line_errors(run, tmp_path, capsys):
+    _, seq, _ = run
+    for argv, needle in (
+            (["reconstruct", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")], "nowhere"),
+            (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--config", str(tmp_path / "x.toml")], "x.toml"),
+            (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--set", "warp.bogus=1"], "bogus"),
+            (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--frames", "3-5"], "--frames")):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("tifusion: error:") and "\n" not in err and needle in err, err
+    assert not (tmp_path / "o").exists()
