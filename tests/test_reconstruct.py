@@ -83,3 +83,14 @@ def test_bad_arguments_give_one_line_errors(run, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.startswith("tifusion: error:") and "\n" not in err and needle in err, err
     assert not (tmp_path / "o").exists()
+    # every frame blank: a clear error, no model files
+    blank = tmp_path / "blank"
+    import shutil
+    shutil.copytree(seq, blank)
+    for png in (blank / "depth").glob("*.png"):
+        png.write_bytes(encode_png(np.zeros((120, 160), np.uint16)))
+    assert cli.main(["reconstruct", str(blank), "--out", str(tmp_path / "b"), "--arch", "cpu", "--quiet",
+                     "--set", "capacity.surfels=40000", "--set", "capacity.nodes=2048"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "could be processed" in err and "\n" not in err, err
+    assert not (tmp_path / "b" / "surfels_live_final.ply").exists() and (tmp_path / "b" / "run.log").exists()

@@ -126,7 +126,7 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
     from . import __version__, init
     from .config import Config
     from .io import open_sequence
-    from .io.errors import SequenceWarning
+    from .io.errors import NoFramesError, SequenceWarning
     from .surfel_fusion import SurfelFusion
 
     if on_bad_frame not in ("skip", "raise"):
@@ -165,13 +165,14 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
                     sys.stderr.flush()
         if tty:
             sys.stderr.write("\n")
-        if not engine._built:
-            raise RuntimeError(f"{seq.path}: no frame could be processed")
+        processed = [t for t in timings if "skipped" not in t]
+        if not processed:
+            raise NoFramesError(seq.path, f"none of the {len(timings)} frames read could be processed "
+                                          f"({len(seq.skipped) + len(engine.skipped)} skipped; see {out / 'run.log'})")
         state = engine.surfels.to_numpy()
         write_surfels_ply(out / "surfels_ref.ply", state, "ref")
         write_surfels_ply(out / "surfels_live_final.ply", state, "live")
         _write_json(out / "timings.json", timings)
-        processed = [t for t in timings if "skipped" not in t]
         skipped = [{"index": i, "reason": r} for i, r in seq.skipped]
         skipped += [{"index": i, "reason": r} for i, r in engine.skipped]
         intr = seq.intrinsics
