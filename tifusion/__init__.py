@@ -7,13 +7,17 @@ Call ``tifusion.init(arch="auto")`` once, then build models and pipelines::
     tifusion.init("auto")
     body = tifusion.SMPLModel.builtin()
     out = body.forward(betas, pose, trans)      # out.vertices (N,3) metres
+
+    seq = tifusion.io.open_sequence("folder")
+    fusion = tifusion.SurfelFusion(tifusion.Config(), seq.intrinsics)
+    fusion.run(seq)                             # or fusion.process(frame) per frame
 """
 
 from .runtime import current_arch, init
 
 __version__ = "0.1.0"
 
-__all__ = ["init", "current_arch", "SMPLModel", "__version__"]
+__all__ = ["init", "current_arch", "SMPLModel", "SurfelFusion", "Config", "__version__"]
 
 
 def __getattr__(name):
@@ -22,4 +26,12 @@ def __getattr__(name):
         from .body.model import SMPLModel
 
         return SMPLModel
+    if name == "SurfelFusion":
+        from .surfel_fusion import SurfelFusion
+
+        return SurfelFusion
+    if name == "Config":
+        from .config import Config
+
+        return Config
     raise AttributeError(f"module 'tifusion' has no attribute {name!r}")
