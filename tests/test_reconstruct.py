@@ -94,3 +94,11 @@ def test_bad_arguments_give_one_line_errors(run, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "could be processed" in err and "\n" not in err, err
     assert not (tmp_path / "b" / "surfels_live_final.ply").exists() and (tmp_path / "b" / "run.log").exists()
+
+
+def test_package_exposes_the_engine():
+    import tifusion
+    from tifusion.config import Config
+    from tifusion.surfel_fusion import SurfelFusion
+
+    assert tifusion.SurfelFusion is SurfelFusion and tifusion.Config is Config
