@@ -241,18 +241,25 @@ def add_synth_parser(subparsers) -> None:
 # tifusion config
 
 
-def _cmd_config(args) -> int:
+def _load_config(path, overrides):
+    """Defaults, then the TOML file ``path`` (or None), then ``section.key=value`` overrides;
+    a malformed file or key becomes a UsageError naming it."""
     from .config import Config, ConfigError
 
     try:
-        cfg = Config.load(args.file) if args.file else Config()
-        for item in args.set or []:
+        cfg = Config.load(path) if path else Config()
+        for item in overrides or []:
             if "=" not in item:
                 raise UsageError(f"--set expects section.key=value, got {item!r}")
             key, value = item.split("=", 1)
             cfg.set(key.strip(), value.strip())
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
+    return cfg
+
+
+def _cmd_config(args) -> int:
+    cfg = _load_config(args.file, args.set)
     print(cfg.dump_toml(with_docs=not args.no_docs), end="")
     return 0
 
@@ -284,25 +291,10 @@ def _parse_frames(text):
     return (start, stop) if stop is not None else slice(start, None)
 
 
-def _load_config(args):
-    from .config import Config, ConfigError
-
-    try:
-        cfg = Config.load(args.config) if args.config else Config()
-        for item in args.set or []:
-            if "=" not in item:
-                raise UsageError(f"--set expects section.key=value, got {item!r}")
-            key, value = item.split("=", 1)
-            cfg.set(key.strip(), value.strip())
-    except ConfigError as exc:
-        raise UsageError(str(exc)) from None
-    return cfg
-
-
 def _cmd_reconstruct(args) -> int:
     from .reconstruct import format_summary, reconstruct
 
-    cfg = _load_config(args)
+    cfg = _load_config(args.config, args.set)
     summary = reconstruct(args.sequence, args.out, cfg, arch=args.arch, frames=_parse_frames(args.frames),
                           on_bad_frame=args.on_bad_frame, progress=not args.quiet)
     print(format_summary(summary))
