@@ -18,10 +18,12 @@ def body():
     return SMPLModel.builtin()
 
 
-def _run(body, tmp, motion, frames, **overrides):
+def _run(body, tmp, motion, frames, seed=5, **overrides):
     out = tmp / motion
+    if out.exists():
+        out = tmp / f"{motion}_{len(list(tmp.iterdir()))}"
     generate(out, SynthOptions(frames=frames, width=160, height=120, motion=motion, noise="none",
-                               clothes=False, object=False, seed=5), model=body, progress=False)
+                               clothes=False, object=False, seed=seed), model=body, progress=False)
     seq = open_sequence(out)
     cfg = Config()
     cfg.set("preprocess.bilateral_radius", "0")   # isolate tracking from the filter's smoothing bias
@@ -204,3 +206,15 @@ def test_surfel_capacity_overflow_sequence(body, tmp_path_factory, caplog):
     ids = d["node_ids"]
     assert ids.max() < m and ((ids >= 0) | (ids == -1)).all()
     assert (ids[:, 0] >= 0).all()                     # every surfel kept a node
+
+
+def test_quality_trigger_reacquires_a_lost_forearm(body, tmp_path_factory):
+    """The waving forearm outruns the 3 cm correspondence gate: with the tracking-quality trigger
+    the engine reinitialises (reason "quality") and its last frame is closer to the GT body than
+    without the trigger."""
+    tmp = tmp_path_factory.mktemp("quality")
+    on, _, fusion_on = _run(body, tmp / "on", "wave", 30, seed=0)
+    off, _, fusion_off = _run(body, tmp / "off", "wave", 30, seed=0, pipeline__reinit_unexplained="0")
+    assert any(r == "quality" for _, r in fusion_on.reinit_log), fusion_on.reinit_log
+    assert fusion_off.reinit_log == []
+    assert on[-1] < off[-1], (on[-1], off[-1])
