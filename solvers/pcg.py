@@ -695,14 +695,15 @@ class PCGSolver:
         self.n[None] = ti.max(n, 0)
         self.warm[None] = warm
         self.bb[None] = 0
-        for i in range(self.n[None]):
-            if warm != 0:
-                self.x[i] = ti.cast(x[i], self.dtype)
-            else:
-                self.x[i] = ti.Vector.zero(self.dtype, self.block_size)
-            bi = ti.cast(b[i], self.dtype)
-            self.r[i] = bi
-            self.bb[None] += bi.dot(bi)
+        for i in range(cap):                     # static bounds on reductions: see _func_update
+            if i < self.n[None]:
+                if warm != 0:
+                    self.x[i] = ti.cast(x[i], self.dtype)
+                else:
+                    self.x[i] = ti.Vector.zero(self.dtype, self.block_size)
+                bi = ti.cast(b[i], self.dtype)
+                self.r[i] = bi
+                self.bb[None] += bi.dot(bi)
 
     @ti.func
     def _func_start(self, lam, tol2):
@@ -712,7 +713,9 @@ class PCGSolver:
         lam_ = ti.cast(lam, self.dtype)
         self.rz[None] = 0
         self.rr[None] = 0
-        for i in range(self.n[None]):
+        for i in range(self.capacity_rows):
+            if i >= self.n[None]:
+                continue
             D = self.diag[i]
             for k in ti.static(range(self.block_size)):
                 D[k, k] += lam_
@@ -755,10 +758,14 @@ class PCGSolver:
         self.pAp[None] = 0
         self.rz_new[None] = 0
         self.rr[None] = 0
-        for i in range(self.n_loop[None]):
-            ap = self.Ap[i] + lam_ * self.p[i]
-            self.Ap[i] = ap
-            self.pAp[None] += self.p[i].dot(ap)
+        # The reduction loops run over the static row capacity with a guard: a runtime bound
+        # makes the CUDA backend launch a device-filling grid whose every warp then adds its
+        # (mostly empty) partial sum atomically into the one scalar.
+        for i in range(self.capacity_rows):
+            if i < self.n_loop[None]:
+                ap = self.Ap[i] + lam_ * self.p[i]
+                self.Ap[i] = ap
+                self.pAp[None] += self.p[i].dot(ap)
         if self.active[None] != 0:
             if self.pAp[None] > 0:
                 self.alpha[None] = self.rz[None] / self.pAp[None]
@@ -766,15 +773,16 @@ class PCGSolver:
                 self.active[None] = 0
                 self.n_loop[None] = 0
                 self.status[None] |= _STATUS_BREAKDOWN
-        for i in range(self.n_loop[None]):
-            a = self.alpha[None]
-            self.x[i] += a * self.p[i]
-            r = self.r[i] - a * self.Ap[i]
-            z = self.Minv[i] @ r
-            self.r[i] = r
-            self.z[i] = z
-            self.rz_new[None] += r.dot(z)
-            self.rr[None] += r.dot(r)
+        for i in range(self.capacity_rows):
+            if i < self.n_loop[None]:
+                a = self.alpha[None]
+                self.x[i] += a * self.p[i]
+                r = self.r[i] - a * self.Ap[i]
+                z = self.Minv[i] @ r
+                self.r[i] = r
+                self.z[i] = z
+                self.rz_new[None] += r.dot(z)
+                self.rr[None] += r.dot(r)
         if self.active[None] != 0:
             it = self.iterations[None] + 1
             self.iterations[None] = it

@@ -491,9 +491,11 @@ class WarpSolver:
                                         self.rhs[idx[k]] += (-lam * w * r) * J
                                 self.data_jacobian[i, k] = J
             self.data_pixel[i] = pix
-        # The blocks: one thread per (pair, slot pair), so add_block is inlined once. Loops run
-        # to the live counts (read on the device: a small serial task per loop), not over the
-        # capacities (500 000 surfels × 10 slot pairs of guards each launch).
+        # The blocks: one thread per (pair, slot pair), so add_block is inlined once. Surfel loops
+        # run to the live count (read on the device), not over the 500 000-row capacity; node
+        # loops keep the static node capacity with guards (a runtime bound makes the CUDA
+        # backend launch a device-filling grid, and every warp of it adds its partial energy
+        # atomically into the one scalar).
         for t in range(ti.min(S.count[None], S.capacity) * N_SLOT_PAIRS):
             i = t // N_SLOT_PAIRS
             p = t - i * N_SLOT_PAIRS
@@ -520,7 +522,7 @@ class WarpSolver:
         """E_reg: energy and (``assemble``) rhs and the (i, i), (j, j), (i, j) blocks of every edge."""
         G = self.graph
         NB = ti.static(NODE_NEIGHBOURS)
-        for t in range(ti.min(G.count[None], G.capacity) * NB):
+        for t in range(G.capacity * NB):
             j = t // NB
             e = t - j * NB
             if j < G.count[None]:
@@ -564,7 +566,7 @@ class WarpSolver:
         self.energy_data[None] = 0.0
         self.energy_reg[None] = 0.0
         self.pairs[None] = 0
-        for k in range(ti.min(G.count[None], G.capacity)):
+        for k in range(G.capacity):
             self.rhs[k] = ti.Vector([0.0] * 6)
         self._func_data_term(frame, assemble, lam_data, sigma, max_dist * max_dist, min_dot, c_min, only_fg)
         self._func_reg_term(assemble, lam_reg)
@@ -601,7 +603,7 @@ class WarpSolver:
         for i in range(self.pcg.n[None]):
             self.twist[i] = ti.cast(self.pcg.x[i], ti.f32)
         G = self.graph
-        for k in range(ti.min(G.count[None], G.capacity)):
+        for k in range(G.capacity):
             if k < G.count[None]:
                 G.dq[k] = ti_dq_normalize(ti_dq_mul(ti_dq_from_twist(self.twist[k]), G.dq[k]))
         self.iterations[None] += 1
@@ -634,7 +636,7 @@ class WarpSolver:
                 n = ti_dq_transform_normal(U, _func_xyz(nr))
                 S.live_pos_conf[i] = ti.Vector([v[0], v[1], v[2], pc[3]])
                 S.live_normal_radius[i] = ti.Vector([n[0], n[1], n[2], nr[3]])
-        for k in range(ti.min(G.count[None], G.capacity)):
+        for k in range(G.capacity):
             if k < G.count[None]:
                 G.live_pos[k] = ti_dq_transform_point(G.dq[k], G.ref_pos[k])
         ed = ti.cast(self.energy_data[None], ti.f64)
