@@ -18,6 +18,15 @@ def body():
     return SMPLModel.builtin()
 
 
+def _fusion(seq, surfels, nodes, overrides):
+    """A SurfelFusion for ``seq`` with the given capacities and ``section__key=value`` overrides."""
+    cfg = Config()
+    cfg.capacity.surfels, cfg.capacity.nodes = surfels, nodes
+    for key, value in overrides.items():
+        cfg.set(key.replace("__", "."), value)
+    return SurfelFusion(cfg, seq.intrinsics)
+
+
 def _run(body, tmp, motion, frames, seed=5, **overrides):
     out = tmp / motion
     if out.exists():
@@ -25,12 +34,8 @@ def _run(body, tmp, motion, frames, seed=5, **overrides):
     generate(out, SynthOptions(frames=frames, width=160, height=120, motion=motion, noise="none",
                                clothes=False, object=False, seed=seed), model=body, progress=False)
     seq = open_sequence(out)
-    cfg = Config()
-    cfg.set("preprocess.bilateral_radius", "0")   # isolate tracking from the filter's smoothing bias
-    cfg.capacity.surfels, cfg.capacity.nodes = 40_000, 2048
-    for key, value in overrides.items():
-        cfg.set(key.replace("__", "."), value)
-    fusion = SurfelFusion(cfg, seq.intrinsics)
+    # bilateral filter off: isolate tracking from the filter's smoothing bias
+    fusion = _fusion(seq, 40_000, 2048, dict({"preprocess__bilateral_radius": "0"}, **overrides))
     gt = seq.gt()
     errors, counts = [], []
     for t, fr in enumerate(seq):
@@ -79,11 +84,7 @@ def _run_long(body, out, noise, **overrides):
     generate(out, SynthOptions(frames=60, width=320, height=240, motion="squat", speed=0.5, noise=noise,
                                clothes=False, object=False, seed=2), model=body, progress=False)
     seq = open_sequence(out)
-    cfg = Config()
-    cfg.capacity.surfels, cfg.capacity.nodes = 60_000, 4096
-    for key, value in overrides.items():
-        cfg.set(key.replace("__", "."), value)
-    fusion = SurfelFusion(cfg, seq.intrinsics)
+    fusion = _fusion(seq, 60_000, 4096, overrides)
     gt = seq.gt()
     counts, first_steps = [], []
     for t, fr in enumerate(seq):
