@@ -145,6 +145,14 @@ class WarpSolverOptions:
     lambda_data: float = 1.0
     """Weight of E_data (SurfelWarp: 1)."""
 
+    rotation_damping: float = 0.0
+    """Metres² per radian². Levenberg–Marquardt damping μ‖ω_k‖² on the rotation part of every
+    node's step only (translations stay free): holds node rotations that the data term barely
+    observes (a patch's spin about its own normal) from drifting along soft modes. Off by
+    default: measured 2026-12-14 (ti.cpu, 320x240, no noise), 0.1 brought a rigidly moving
+    body's median node rotation error from 1.27° to 0.40° (max 16° → 3.2°) but raised the slow
+    squat's frame-59 error from 1.05 to 1.37 mm (its Kinect-noise run: 3.93 → 4.46 mm)."""
+
     lambda_reg: float = 0.2
     """Weight of E_reg (SurfelWarp: 2.3). Lowered: measured on the built-in body's synthetic
     ``squat`` at 320x240 without noise (bilateral filter off, 25 frames), the live surfels' mean
@@ -175,7 +183,7 @@ class WarpSolverOptions:
             v = getattr(self, name)
             if int(v) != v or v < 0:
                 raise ValueError(f"WarpSolverOptions.{name} must be an integer >= 0, not {v!r}")
-        for name in ("pcg_tolerance", "damping", "lambda_data", "lambda_reg"):
+        for name in ("pcg_tolerance", "damping", "rotation_damping", "lambda_data", "lambda_reg"):
             v = getattr(self, name)
             if not (v >= 0.0 and math.isfinite(v)):
                 raise ValueError(f"WarpSolverOptions.{name} must be finite and >= 0, not {v!r}")
@@ -553,7 +561,7 @@ class WarpSolver:
     @ti.kernel
     def _kernel_linearize(self, frame: ti.template(), it: ti.i32, assemble: ti.i32, lam_data: ti.f32,
                           lam_reg: ti.f32, sigma: ti.f32, max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32,
-                          only_fg: ti.i32):
+                          only_fg: ti.i32, mu_rot: ti.f32):
         """Energies (and, with ``assemble``, JᵀWJ and −JᵀWr) at the current transforms; ``it`` is
         the history slot (0 starts a solve)."""
         G = self.graph
@@ -570,6 +578,13 @@ class WarpSolver:
             self.rhs[k] = ti.Vector([0.0] * 6)
         self._func_data_term(frame, assemble, lam_data, sigma, max_dist * max_dist, min_dot, c_min, only_fg)
         self._func_reg_term(assemble, lam_reg)
+        if assemble != 0 and mu_rot > 0:
+            D = ti.Matrix.zero(ti.f32, 6, 6)
+            for a in ti.static(range(3)):
+                D[a, a] = mu_rot
+            for k in range(G.capacity):
+                if k < G.count[None]:
+                    self.matrix.add_block(k, k, D)
         if it < self.history_capacity:
             self.history_data[it] = ti.cast(self.energy_data[None], ti.f64)
             self.history_reg[it] = ti.cast(self.energy_reg[None], ti.f64)
@@ -681,7 +696,8 @@ class WarpSolver:
     def _linearize(self, o: WarpSolverOptions, it: int, assemble: bool) -> None:
         self._kernel_linearize(self.frame, int(it), int(bool(assemble)), float(o.lambda_data),
                                float(o.lambda_reg), float(o.robust_sigma), float(o.max_distance),
-                               float(o.min_normal_dot), float(o.min_confidence), int(bool(o.only_foreground)))
+                               float(o.min_normal_dot), float(o.min_confidence), int(bool(o.only_foreground)),
+                               float(o.rotation_damping))
 
     def linearize(self, options: WarpSolverOptions | None = None) -> None:
         """Assemble JᵀWJ (``matrix``) and −JᵀWr (``rhs``) at the current transforms, without a step.
