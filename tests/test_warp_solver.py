@@ -501,6 +501,24 @@ def test_normal_equations_match_dense_assembly(linearized, hinge):
     assert tiles.sum() > 6 * n
 
 
+def test_rotation_damping_adds_to_rotation_diagonal_only(containers, linearized, hinge):
+    """``rotation_damping`` μ adds μ to the three ω rows of every live node's diagonal block and
+    nothing else (same state re-linearised; the right-hand side is unchanged)."""
+    import dataclasses
+
+    c = containers
+    mu = 0.0375
+    load(c.surfels, c.graph, c.frame, hinge, linearized.dq)
+    c.solver.linearize(dataclasses.replace(linearized.opts, rotation_damping=mu))
+    A_mu, b_mu = c.solver.normal_equations()
+    A0, b0 = linearized.system
+    n = len(hinge["nodes"])
+    expect = np.diag(np.tile([mu, mu, mu, 0.0, 0.0, 0.0], n))
+    scale = np.abs(A0).max()
+    assert np.abs((A_mu - A0) - expect).max() <= TOL_F32 * scale
+    assert np.abs(b_mu - b0).max() <= TOL_F32 * np.abs(b0).max()
+
+
 @pytest.fixture(scope="module")
 def hinge_solve(containers, hinge):
     """Solve the hinge scene from identity with the default iteration counts (6 × 10) and
