@@ -29,23 +29,51 @@ def point_triangle_distance(p, a, b, c):
     return np.where(inside, d_in, d_edge)
 
 
-def point_mesh_distance(points, verts, faces, k=24):
+def vertex_face_table(faces, n_vertices: int) -> np.ndarray:
+    """(N, D) int64: the faces around each vertex, padded with -1 (D = the largest vertex degree)."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1)
+    counts = np.bincount(f, minlength=n_vertices)
+    order = np.argsort(f, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(f)) - np.repeat(starts, counts)
+    table = np.full((n_vertices, max(1, int(counts.max(initial=0)))), -1, dtype=np.int64)
+    table[f[order], slot] = order // 3
+    return table
+
+
+def point_mesh_distance(points, verts, faces, k=24, chunk_pairs=1 << 18):
     """Distance (metres) of each point (M, 3) to a triangle mesh (verts (N, 3), faces (F, 3)).
 
     Exact over the faces around each point's k nearest vertices, which holds the nearest face
     for any point near a reasonably regular mesh (the use here: live surfels against the GT
-    surface); far points may be over-estimated.
+    surface); far points may be over-estimated. Vectorised over blocks of about
+    ``chunk_pairs`` (point, candidate face) pairs, so memory stays bounded for any M.
     """
-    verts = verts.astype(np.float64)
-    _, nearest = cKDTree(verts).query(points, k=k)
-    vf = [[] for _ in range(len(verts))]
-    for fi, f in enumerate(faces):
-        for vi in f:
-            vf[vi].append(fi)
+    verts = np.asarray(verts, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     best = np.full(len(points), np.inf)
-    for i, p in enumerate(points):
-        cand = np.unique(np.concatenate([vf[j] for j in nearest[i]]))
-        tri = verts[faces[cand]]
-        d = point_triangle_distance(np.repeat(p[None], len(cand), 0), tri[:, 0], tri[:, 1], tri[:, 2])
-        best[i] = d.min()
+    if len(points) == 0 or len(faces) == 0:
+        return best
+    k = max(1, min(int(k), len(verts)))
+    _, nearest = cKDTree(verts).query(points, k=k)
+    nearest = np.asarray(nearest).reshape(len(points), k)
+    table = vertex_face_table(faces, len(verts))
+    width = k * table.shape[1]
+    step = max(1, int(chunk_pairs) // width)
+    for a in range(0, len(points), step):
+        # candidate faces of each point, sorted so that repeats (a face around several of the
+        # k vertices) sit side by side and are computed once
+        cand = np.sort(table[nearest[a:a + step]].reshape(-1, width), axis=1)   # (c, k * D), -1 = none
+        keep = cand >= 0
+        keep[:, 1:] &= cand[:, 1:] != cand[:, :-1]
+        rows, cols = np.nonzero(keep)                                             # row-major: grouped by row
+        fi = cand[rows, cols]
+        tri = verts[faces[fi]]                                                    # (pairs, 3, 3)
+        d = point_triangle_distance(points[a + rows], tri[:, 0], tri[:, 1], tri[:, 2])
+        counts = keep.sum(axis=1)
+        has = counts > 0
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[has]
+        if len(d):
+            best[a + np.flatnonzero(has)] = np.minimum.reduceat(d, starts)
     return best
