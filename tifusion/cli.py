@@ -320,10 +320,101 @@ def add_reconstruct_parser(subparsers) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
+# tifusion render
+
+
+def _cmd_render(args) -> int:
+    if args.turntable_views < 0:
+        raise UsageError(f"--turntable-views must be >= 0, got {args.turntable_views}")
+    if args.fps is not None and not args.fps > 0:
+        raise UsageError(f"--fps must be positive, got {args.fps}")
+    from .video import check_run
+
+    check_run(args.out, gt_body=args.gt_body, sequence=args.sequence)   # input faults before Taichi starts
+    from . import init
+    from .render import RenderUnavailable
+    from .video import render_run
+
+    init(args.arch)
+    try:
+        done = render_run(args.out, shade=args.shade, turntable_views=args.turntable_views, fps=args.fps,
+                          gt_body=args.gt_body, sequence=args.sequence, progress=not args.quiet)
+    except RenderUnavailable as exc:
+        raise UsageError(str(exc)) from None
+    print(f"wrote {len(done['frames'])} frames, {done['live_mp4']}"
+          + (f", {len(done['turntable'])} turntable views, {done['turntable_mp4']}" if done["turntable"] else ""))
+    return 0
+
+
+def add_render_parser(subparsers) -> None:
+    p = subparsers.add_parser("render", help="draw a run's live model beside the input depth, and a turntable",
+                              description="Render a finished run: per saved live model (OUT/live/, else "
+                                          "surfels_live_final.ply) the surfels from the input camera beside "
+                                          "the colour-mapped input depth, into OUT/renders/frames/*.png and "
+                                          "OUT/renders/live.mp4; a turntable of surfels_ref.ply into "
+                                          "OUT/renders/turntable/*.png and OUT/renders/turntable.mp4.")
+    p.add_argument("out", help="the output folder of tifusion reconstruct")
+    p.add_argument("--shade", default="normal", choices=["normal", "color"],
+                   help="colour surfels by their normals (default) or their observed colours")
+    p.add_argument("--turntable-views", type=int, default=36, metavar="N", help="turntable views (0: none)")
+    p.add_argument("--fps", type=float, default=None, help="video frame rate (default: the sequence's, else 30)")
+    p.add_argument("--gt-body", action="store_true",
+                   help="overlay the ground-truth body of the sequence's gt.npz (synthetic sequences)")
+    p.add_argument("--sequence", default=None, metavar="SEQ",
+                   help="the input sequence folder, in place of the one run.json names")
+    p.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_render)
+
+
+# ----------------------------------------------------------------------------------------------
+# tifusion eval
+
+
+def _cmd_eval(args) -> int:
+    from .evaluate import check_inputs, format_metrics
+
+    if not args.completeness_radius > 0:
+        raise UsageError(f"--completeness-radius must be positive, got {args.completeness_radius}")
+    if args.max_points < 0:
+        raise UsageError(f"--max-points must be >= 0, got {args.max_points}")
+    check_inputs(args.out, args.gt)                 # input faults are reported before Taichi starts
+    from . import init
+    from .evaluate import evaluate
+
+    init(args.arch)
+    metrics = evaluate(args.out, args.gt, completeness_radius=args.completeness_radius,
+                       max_points=args.max_points or None)
+    if args.json:
+        print(json.dumps(metrics, indent=1))
+    else:
+        print(format_metrics(metrics))
+        print(f"wrote {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+def add_eval_parser(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="score a run against a synthetic sequence's ground truth",
+                              description="Surface error and completeness of the saved live models against "
+                                          "the ground-truth body, and joint errors of OUT/body.npz when it "
+                                          "exists (millimetres); writes OUT/metrics.json and OUT/metrics.png.")
+    p.add_argument("out", help="the output folder of tifusion reconstruct")
+    p.add_argument("--gt", required=True, metavar="SEQ", help="the sequence folder holding gt.npz")
+    p.add_argument("--completeness-radius", type=float, default=0.01, metavar="M",
+                   help="a GT vertex counts as covered by a surfel this close, metres (default 0.01)")
+    p.add_argument("--max-points", type=int, default=20000,
+                   help="surfels per frame for the surface error (even stride; 0: all)")
+    p.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.set_defaults(func=_cmd_eval)
+
+
+# ----------------------------------------------------------------------------------------------
 # Entry point
 
 #: One ``add_parser(subparsers)`` function per top-level command, in help order.
-COMMANDS = [add_body_parser, add_synth_parser, add_reconstruct_parser, add_config_parser]
+COMMANDS = [add_body_parser, add_synth_parser, add_reconstruct_parser, add_config_parser,
+            add_render_parser, add_eval_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:
