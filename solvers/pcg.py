@@ -30,6 +30,10 @@ Launches of one ``solve`` (each Python-side kernel call costs ~27 µs on a GPU; 
 kernel run back to back on the device, without Python in between):
 
 - fused operator (``BlockSparseMatrix``): 1 set-up + 1 per iteration + 1 finish;
+  ``BlockSparseMatrix`` also offers ``accumulate_apply_dot_func`` (the product and pᵀAp in one
+  pass over its blocks), with which an iteration is four device tasks inside its launch
+  instead of seven (``PCGSolver._func_iteration_lean``): on a GPU each task of a kernel is a
+  device-side launch of its own, and at a few hundred rows their fixed cost is the iteration's;
 - operator with ``apply`` / ``diagonal_blocks`` only: 3 set-up (4 on a warm start: ``apply`` of
   x0) + 2 per iteration (``apply``, then the update kernel) + 1 finish;
 - then one host read of a 4-entry result field (itself a copy launch).
@@ -66,6 +70,19 @@ MAX_CAPACITY_ROWS = 46340
 _EMPTY = -1
 _STATUS_ROWS_EXCEEDED = 1     # the operator's n exceeds the solver's (or b's / x's) capacity
 _STATUS_BREAKDOWN = 2         # pᵀ(A + λI)p ≤ 0 with a non-zero residual: A is not SPD on p
+
+# Block pairs per thread in the product-and-dot pass (accumulate_apply_dot_func).
+_DOT_CHUNK = 16
+
+# Slots of PCGSolver.scalars, a (2, _N_SLOTS) table indexed by the parity of the iteration (the
+# lean iteration keeps this iteration's and the next one's reduction targets apart, so no loop
+# ever reads a scalar that another loop of the same iteration is still summing).
+_S_PAP = 0      # pᵀ A p (without λ)
+_S_PP = 1       # pᵀ p of the iteration's direction
+_S_RZ = 2       # rᵀ z at the start of the iteration
+_S_RZN = 3      # rᵀ z after the update
+_S_RR = 4       # rᵀ r after the update
+_N_SLOTS = 5
 
 
 def _require_taichi() -> None:
@@ -450,6 +467,45 @@ class BlockSparseMatrix:
                     y[i] += (0.5 * (A + A.transpose())) @ ti.cast(x[i], y.dtype)
 
     @ti.func
+    def accumulate_apply_dot_func(self, x: ti.template(), y: ti.template(), active: ti.template(),
+                                  dot: ti.template(), dot_row: ti.template(), dot_col: ti.template()):
+        """y[i] += Σ_j A_ij x[j] for i < n, and dot[dot_row[None], dot_col] += xᵀ A x, when
+        active[None] != 0: one top-level loop (y must be zero beforehand for y = A x).
+
+        xᵀAx is summed over the stored pairs (2 x_iᵀ A_ij x_j off the diagonal, x_iᵀ A_ii x_i on
+        it), so the product and the dot product share the pass over the blocks. Each thread
+        takes ``_DOT_CHUNK`` pairs (interleaved, so a warp still reads consecutive pairs) and adds
+        its partial dot product with one atomic: a reduction costs capacity_pairs / _DOT_CHUNK
+        atomics into the scalar whatever the grid size.
+        """
+        ny = ti.static(min(y.shape[0], x.shape[0]))
+        nt = ti.static((self.capacity_pairs + _DOT_CHUNK - 1) // _DOT_CHUNK)
+        for c in range(nt):
+            if active[None] != 0:
+                n_pairs = ti.min(self.n_pairs[None], self.capacity_pairs)
+                acc = ti.cast(0.0, y.dtype)
+                for k in range(_DOT_CHUNK):
+                    p = c + k * nt
+                    if p < n_pairs:
+                        i = self.pair_row[p]
+                        j = self.pair_col[p]
+                        if j < ny:
+                            A = ti.cast(self.blocks[p], y.dtype)
+                            xi = ti.cast(x[i], y.dtype)
+                            if i != j:
+                                xj = ti.cast(x[j], y.dtype)
+                                Axj = A @ xj
+                                y[i] += Axj
+                                y[j] += A.transpose() @ xi
+                                acc += 2.0 * xi.dot(Axj)
+                            else:
+                                Axi = (0.5 * (A + A.transpose())) @ xi
+                                y[i] += Axi
+                                acc += xi.dot(Axi)
+                if acc != 0:
+                    dot[dot_row[None], dot_col] += acc
+
+    @ti.func
     def diagonal_blocks_func(self, out: ti.template()):
         """out[i] = A_ii for i < n (zero for a row without a diagonal pair); two top-level loops."""
         no = ti.static(out.shape[0])
@@ -681,6 +737,10 @@ class PCGSolver:
         self.history = ti.field(dtype, shape=self.history_capacity)
         #: (4,) f64: iterations, residual, converged, status: the one read at the end of a solve.
         self.result = ti.field(ti.f64, shape=4)
+        #: (2, 5) dtype: the lean iteration's scalars by iteration parity (_S_* slots).
+        self.scalars = ti.field(dtype, shape=(2, _N_SLOTS))
+        #: () i32: parity of the lean iteration about to run (row of ``scalars``).
+        self.parity = ti.field(ti.i32, shape=())
 
     # ------------------------------------------------------------------------ device pieces
     @ti.func
@@ -801,6 +861,93 @@ class PCGSolver:
         for i in range(self.n_loop[None]):
             self.p[i] = self.z[i] + self.beta[None] * self.p[i]
 
+    @ti.func
+    def _func_start_lean(self, lam, tol2):
+        """``_func_start``, then the lean iteration's state: parity 0, rᵀz and pᵀp of the first
+        direction, every other scalar slot zero, and Ap = 0 (the lean product accumulates)."""
+        self._func_start(lam, tol2)
+        for k in ti.static(range(_N_SLOTS)):
+            self.scalars[0, k] = 0
+            self.scalars[1, k] = 0
+        self.parity[None] = 0
+        self.scalars[0, _S_RZ] = self.rz[None]
+        for i in range(self.capacity_rows):
+            if i < self.n[None]:
+                self.Ap[i] = ti.Vector.zero(self.dtype, self.block_size)
+                self.scalars[0, _S_PP] += self.p[i].dot(self.p[i])
+
+    @ti.func
+    def _func_iteration_lean(self, op: ti.template(), lam, tol2, check_every):
+        """One PCG iteration in four device tasks (``op`` offers ``accumulate_apply_dot_func``):
+
+        1. Ap += A p and pᵀAp in one pass over the blocks;
+        2. per row: α = rᵀz / (pᵀAp + λ pᵀp), x += αp, r −= α(Ap + λp), z = M⁻¹r, Ap = 0, and
+           the sums r'ᵀz', r'ᵀr';
+        3. per row: β = r'ᵀz' / rᵀz, p = z + βp, and the sum p'ᵀp';
+        4. serial: counters, residual history, convergence test, next iteration's slots.
+
+        The same arithmetic as ``_func_update`` (which needs Ap = A p and seven tasks): every
+        row thread reads the finished scalars of the previous task, and reductions go to the
+        slots of this iteration's parity while the next one's are zero.
+        """
+        op.accumulate_apply_dot_func(self.p, self.Ap, self.active, self.scalars, self.parity, _S_PAP)
+        lam_ = ti.cast(lam, self.dtype)
+        for i in range(self.capacity_rows):
+            if i < self.n[None] and self.active[None] != 0:
+                s = self.parity[None]
+                den = self.scalars[s, _S_PAP] + lam_ * self.scalars[s, _S_PP]
+                if den > 0:
+                    a = self.scalars[s, _S_RZ] / den
+                    p = self.p[i]
+                    self.x[i] += a * p
+                    r = self.r[i] - a * (self.Ap[i] + lam_ * p)
+                    z = self.Minv[i] @ r
+                    self.r[i] = r
+                    self.z[i] = z
+                    self.scalars[s, _S_RZN] += r.dot(z)
+                    self.scalars[s, _S_RR] += r.dot(r)
+                self.Ap[i] = ti.Vector.zero(self.dtype, self.block_size)
+        for i in range(self.capacity_rows):
+            if i < self.n[None] and self.active[None] != 0:
+                s = self.parity[None]
+                den = self.scalars[s, _S_PAP] + lam_ * self.scalars[s, _S_PP]
+                if den > 0:
+                    rz = self.scalars[s, _S_RZ]
+                    beta = ti.cast(0.0, self.dtype)
+                    if rz > 0:
+                        beta = self.scalars[s, _S_RZN] / rz
+                    p = self.z[i] + beta * self.p[i]
+                    self.p[i] = p
+                    self.scalars[1 - s, _S_PP] += p.dot(p)
+        if self.active[None] != 0:
+            s = self.parity[None]
+            t = 1 - s
+            den = self.scalars[s, _S_PAP] + lam_ * self.scalars[s, _S_PP]
+            if den > 0:
+                self.pAp[None] = den
+                it = self.iterations[None] + 1
+                self.iterations[None] = it
+                rr = self.scalars[s, _S_RR]
+                self.rr[None] = rr
+                self.residual[None] = ti.sqrt(rr / self.bb[None])
+                if it < self.history_capacity:
+                    self.history[it] = self.residual[None]
+                self.rz[None] = self.scalars[s, _S_RZN]
+                self.scalars[t, _S_RZ] = self.scalars[s, _S_RZN]
+                self.scalars[t, _S_PAP] = 0
+                self.scalars[t, _S_RZN] = 0
+                self.scalars[t, _S_RR] = 0
+                self.scalars[s, _S_PP] = 0
+                self.parity[None] = t
+                if it % check_every == 0 and rr <= ti.cast(tol2, self.dtype) * self.bb[None]:
+                    self.active[None] = 0
+                    self.converged[None] = 1
+                    self.n_loop[None] = 0
+            else:
+                self.active[None] = 0
+                self.n_loop[None] = 0
+                self.status[None] |= _STATUS_BREAKDOWN
+
     # ------------------------------------------------------------------------ kernels
     @ti.kernel
     def _kernel_begin_fused(self, op: ti.template(), b: ti.template(), x: ti.template(), warm: ti.i32,
@@ -816,6 +963,19 @@ class PCGSolver:
         """One iteration with a fused operator: Ap = A p, then the update."""
         op.apply_func(self.p, self.Ap, self.active)
         self._func_update(lam, tol2, check_every)
+
+    @ti.kernel
+    def _kernel_begin_lean(self, op: ti.template(), b: ti.template(), x: ti.template(), warm: ti.i32,
+                           lam: ti.f64, tol2: ti.f64):
+        """Set-up for the lean iteration: load, diagonal blocks, A x0 (warm start only), start."""
+        self._func_load(op.n_rows, b, x, warm)
+        op.diagonal_blocks_func(self.diag)
+        op.apply_func(self.x, self.Ap, self.warm)
+        self._func_start_lean(lam, tol2)
+
+    @ti.kernel
+    def _kernel_iterate_lean(self, op: ti.template(), lam: ti.f64, tol2: ti.f64, check_every: ti.i32):
+        self._func_iteration_lean(op, lam, tol2, check_every)
 
     @ti.kernel
     def _kernel_load(self, n_rows: ti.template(), b: ti.template(), x: ti.template(), warm: ti.i32):
@@ -841,6 +1001,11 @@ class PCGSolver:
 
     # ------------------------------------------------------------------------ host API
     @staticmethod
+    def is_lean(op) -> bool:
+        """True when the operator is fused and also offers ``accumulate_apply_dot_func``."""
+        return PCGSolver.is_fused(op) and hasattr(op, "accumulate_apply_dot_func")
+
+    @staticmethod
     def is_fused(op) -> bool:
         """True when the operator offers ``apply_func`` and ``diagonal_blocks_func``."""
         return hasattr(op, "apply_func") and hasattr(op, "diagonal_blocks_func")
@@ -861,7 +1026,11 @@ class PCGSolver:
         tol2 = float(o.tolerance) ** 2
         every = int(o.check_every)
         warm = 1 if warm_start else 0
-        if self.is_fused(op):
+        if self.is_lean(op):
+            self._kernel_begin_lean(op, b, x, warm, lam, tol2)
+            for _ in range(int(o.max_iterations)):           # launches only, no host read
+                self._kernel_iterate_lean(op, lam, tol2, every)
+        elif self.is_fused(op):
             self._kernel_begin_fused(op, b, x, warm, lam, tol2)
             for _ in range(int(o.max_iterations)):           # launches only, no host read
                 self._kernel_iterate_fused(op, lam, tol2, every)

@@ -596,15 +596,14 @@ class WarpSolver:
     def _func_pcg_iterations(self, lam, tol2, n: ti.template()):
         """``n`` PCG iterations on ``matrix``, unrolled (each a no-op once converged)."""
         for _ in ti.static(range(n)):
-            self.matrix.apply_func(self.pcg.p, self.pcg.Ap, self.pcg.active)
-            self.pcg._func_update(lam, tol2, 1)
+            self.pcg._func_iteration_lean(self.matrix, lam, tol2, 1)
 
     @ti.kernel
     def _kernel_step_begin(self, lam: ti.f64, tol2: ti.f64, n: ti.template()):
         """PCG set-up (cold start, block-Jacobi preconditioner) and its first ``n`` iterations."""
         self.pcg._func_load(self.matrix.n_rows, self.rhs, self.twist, 0)
         self.matrix.diagonal_blocks_func(self.pcg.diag)
-        self.pcg._func_start(lam, tol2)
+        self.pcg._func_start_lean(lam, tol2)
         self._func_pcg_iterations(lam, tol2, n)
 
     @ti.kernel

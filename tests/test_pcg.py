@@ -664,3 +664,60 @@ def test_no_host_read_inside_the_iteration_loop(rig64, matrix_free, monkeypatch,
     # Launches (the read's own copy kernel not counted): set-up + k · per-iteration + finish.
     assert counts[9][0] - counts[2][0] == 7 * per_iteration
     assert counts[2][0] == setup + 2 * per_iteration + 1
+
+
+# ---------------------------------------------------------------------------- lean iteration
+
+
+@ti.data_oriented
+class _ApplyOnly:
+    """The assembled matrix seen through ``apply_func`` / ``diagonal_blocks_func`` only: the
+    solver then runs its seven-task iteration instead of the lean four-task one."""
+
+    def __init__(self, matrix):
+        self.m = matrix
+        self.n_rows = matrix.n_rows
+        self.block_size = matrix.block_size
+
+    @ti.func
+    def apply_func(self, x: ti.template(), y: ti.template(), active: ti.template()):
+        self.m.apply_func(x, y, active)
+
+    @ti.func
+    def diagonal_blocks_func(self, out: ti.template()):
+        self.m.diagonal_blocks_func(out)
+
+
+def test_lean_iteration_matches_classic_iterates(rig64, rng_seed):
+    """The lean iteration (product and pᵀAp in one pass, parity-split scalars) follows the
+    same iterates as the classic one: after 1, 4 and 12 iterations, cold and warm, the
+    solutions and the residual histories agree within TOL_F64 (relative)."""
+    rng = np.random.default_rng(rng_seed + 20)
+    system = random_system(rng, 120)
+    n = system["n"]
+    load(rig64, system)
+    solver, A = rig64["solver"], rig64["A"]
+    assert PCGSolver.is_lean(A) and not PCGSolver.is_lean(_ApplyOnly(A))
+    classic = _ApplyOnly(A)
+    b = rng.normal(size=n * B)
+    x0 = 0.1 * rng.normal(size=n * B)
+    for k in (1, 4, 12):
+        for warm in (False, True):
+            out = {}
+            for name, op in (("lean", A), ("classic", classic)):
+                write_vec(rig64["b"], b, np.float64)
+                write_vec(rig64["x"], x0, np.float64)
+                solver.solve(op, rig64["b"], rig64["x"], warm_start=warm,
+                             options=PCGOptions(max_iterations=k, tolerance=0.0, regularization=1e-3))
+                out[name] = (rig64["x"].to_numpy()[:n].reshape(-1), solver.residual_history(),
+                             solver.last_result.iterations)
+            (xl, hl, il), (xc, hc, ic) = out["lean"], out["classic"]
+            assert il == ic == k
+            assert np.abs(xl - xc).max() <= TOL_F64 * np.abs(xc).max()
+            assert np.abs(hl - hc).max() <= TOL_F64 * hc.max()
+    # Convergence stops both at the same iteration.
+    for name, op in (("lean", A), ("classic", classic)):
+        write_vec(rig64["b"], b, np.float64)
+        solver.solve(op, rig64["b"], rig64["x"], options=PCGOptions(max_iterations=300, tolerance=1e-10))
+        out[name] = solver.last_result
+    assert out["lean"].converged and out["lean"].iterations == out["classic"].iterations
