@@ -281,6 +281,8 @@ class PointHashGrid:
         for I in ti.grouped(self.cell_snode):
             ti.deactivate(self.cell_snode, I)
         for I in ti.grouped(self.block_snode):
+            # a claim left set would stop the next build from activating the block up front
+            self._block_claim[I] = 0
             ti.deactivate(self.block_snode, I)
         for k in range(cells.shape[0]):
             c = ti.Vector([cells[k, 0], cells[k, 1], cells[k, 2]])

@@ -291,12 +291,30 @@ def _parse_frames(text):
     return (start, stop) if stop is not None else slice(start, None)
 
 
+def _frame_count(flag):
+    def parse(text):
+        try:
+            n = int(text)
+        except ValueError:
+            n = -1
+        if n < 0:
+            raise UsageError(f"{flag} expects a whole number of frames >= 0, got {text!r}")
+        return n
+    return parse
+
+
 def _cmd_reconstruct(args) -> int:
+    from .checkpoint import CheckpointError
     from .reconstruct import format_summary, reconstruct
 
     cfg = _load_config(args.config, args.set)
-    summary = reconstruct(args.sequence, args.out, cfg, arch=args.arch, frames=_parse_frames(args.frames),
-                          on_bad_frame=args.on_bad_frame, progress=not args.quiet)
+    try:
+        summary = reconstruct(args.sequence, args.out, cfg, arch=args.arch, frames=_parse_frames(args.frames),
+                              on_bad_frame=args.on_bad_frame, progress=not args.quiet,
+                              checkpoint_every=args.checkpoint_every, resume=args.resume,
+                              save_every=args.save_every)
+    except CheckpointError as exc:
+        raise UsageError(str(exc)) from None
     print(format_summary(summary))
     print(f"outputs in {args.out}")
     return 0
@@ -306,7 +324,10 @@ def add_reconstruct_parser(subparsers) -> None:
     p = subparsers.add_parser("reconstruct", help="fuse a depth sequence into a surfel model",
                               description="Track and fuse a depth (RGB-D or depth-only) sequence into a "
                                           "warped surfel model; writes surfels_ref.ply, "
-                                          "surfels_live_final.ply, timings.json, run.json and run.log.")
+                                          "surfels_live_final.ply, timings.json, run.json and run.log. "
+                                          "With --checkpoint-every N a run killed at any point can be "
+                                          "continued with --resume; the outputs then equal an "
+                                          "uninterrupted run's.")
     p.add_argument("sequence", help="a sequence folder (tifusion, TUM or VolumeDeform layout)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
@@ -315,6 +336,15 @@ def add_reconstruct_parser(subparsers) -> None:
     p.add_argument("--frames", default=None, metavar="A:B", help="frame indices A (inclusive) to B (exclusive)")
     p.add_argument("--on-bad-frame", default="skip", choices=["skip", "raise"],
                    help="skip and list bad frames (default), or stop at the first")
+    p.add_argument("--checkpoint-every", type=_frame_count("--checkpoint-every"), default=0, metavar="N",
+                   help="write OUT/checkpoint.npz (the whole tracker state and the records so far) every N "
+                        "processed frames; removed when the run completes (default 0: never)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/checkpoint.npz: the same sequence, --frames, --on-bad-frame and "
+                        "configuration are required; frames done are not read again, run.log is appended to")
+    p.add_argument("--save-every", type=_frame_count("--save-every"), default=0, metavar="N",
+                   help="write the live surfels to OUT/live/surfels_live_INDEX.ply (INDEX: the frame's "
+                        "index, 5 digits) every N processed frames (default 0: never)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_cmd_reconstruct)
 

@@ -16,6 +16,27 @@ tracking joins it later. Outputs in OUT, each written atomically (temporary file
 Bad frames (unreadable, truncated, wrong size, 8-bit depth, NaN: the reader's checks; too little
 foreground: the engine's) are skipped and listed under ``on_bad_frame="skip"`` (the default), or
 stop the run with the reader's error under ``"raise"``; outputs already written stay intact.
+
+Long runs (CLI flags in brackets):
+
+- ``checkpoint_every=N`` [``--checkpoint-every N``]: every N processed frames (frames the engine
+  skipped do not count) ``checkpoint.npz`` is written in OUT (``tifusion.checkpoint``: the
+  engine's whole state plus the records so far: per-frame timings, skipped frames, the place
+  in the sequence, wall time), atomically and flushed to disk. A run that completes removes it.
+- ``resume=True`` [``--resume``]: go on from OUT/checkpoint.npz, with the same sequence,
+  frame range, bad-frame rule, configuration and camera (anything else is a one-line error,
+  as is a missing checkpoint): the frames it holds are not read again, the engine and the
+  records are restored, and the run continues after its last frame. Killed at any moment and
+  resumed, a run writes the same outputs as one never interrupted: bit for bit on a
+  single-threaded CPU backend, within float tolerance otherwise, as two uninterrupted runs
+  differ (float atomics). ``run.log`` is appended to; ``run.json`` counts the whole run
+  (``frames_read`` and ``frames_processed`` include the frames done before the checkpoint,
+  ``wall_s`` adds the wall time up to each checkpoint resumed from) and lists every resume
+  under ``resumed_from``: ``{"frame_index", "frames_read", "frames_processed"}`` of the
+  checkpoint (empty for an uninterrupted run). Pass ``--checkpoint-every`` again to keep
+  checkpointing.
+- ``save_every=N`` [``--save-every N``]: every N processed frames the live surfels are written to
+  ``live/surfels_live_{index:05d}.ply`` (the frame's index in the sequence; same PLY layout).
 """
 
 import json
@@ -32,6 +53,10 @@ import numpy as np
 from .io.atomic import atomic_write, atomic_write_bytes
 
 log = logging.getLogger("tifusion.reconstruct")
+
+#: File name of the checkpoint in OUT, and of the folder of periodic live PLYs.
+CHECKPOINT_NAME = "checkpoint.npz"
+LIVE_DIR = "live"
 
 #: PLY vertex properties of a surfel file, in order (name, numpy dtype).
 PLY_PROPERTIES = (("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
@@ -107,7 +132,8 @@ def _device_name(arch: str) -> str:
 
 
 def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=None, on_bad_frame: str = "skip",
-                progress: bool = True) -> dict:
+                progress: bool = True, checkpoint_every: int = 0, resume: bool = False,
+                save_every: int = 0) -> dict:
     """Run the engine over a sequence folder and write the outputs into ``out`` (module docstring).
 
     Args:
@@ -118,12 +144,18 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         frames: None or (start, stop) frame indices, stop exclusive.
         on_bad_frame: "skip" or "raise" (see the module docstring).
         progress: print a progress line per frame to stderr.
+        checkpoint_every: write OUT/checkpoint.npz every this many processed frames (0: never).
+        resume: continue from OUT/checkpoint.npz (``tifusion.checkpoint.CheckpointError`` when
+            there is none or it does not fit this run).
+        save_every: write OUT/live/surfels_live_{index:05d}.ply every this many processed
+            frames (0: never).
 
     Returns the summary dict that ``run.json`` holds.
     """
     import taichi as ti
 
     from . import __version__, init
+    from .checkpoint import CheckpointError, load_checkpoint, restore_checkpoint, save_checkpoint
     from .config import Config
     from .io import open_sequence
     from .io.errors import NoFramesError, SequenceWarning
@@ -131,11 +163,35 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
 
     if on_bad_frame not in ("skip", "raise"):
         raise ValueError(f"on_bad_frame must be 'skip' or 'raise', not {on_bad_frame!r}")
+    for name, v in (("checkpoint_every", checkpoint_every), ("save_every", save_every)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{name} must be a whole number of frames >= 0, not {v!r}")
     cfg = config or Config()
     seq = open_sequence(sequence_path, on_bad_frame=on_bad_frame, frames=frames)
     out = Path(out)
+    ckpt_path = out / CHECKPOINT_NAME
+    # What a checkpoint must share with this run besides the configuration and the camera.
+    run_key = {"sequence": str(Path(seq.path).resolve()), "layout": seq.layout, "on_bad_frame": on_bad_frame,
+               "frames": [int(seq.indices[0]), int(seq.indices[-1]), len(seq)]}
+    ck = None
+    if resume:
+        # Read and checked before anything is written or Taichi is started.
+        if not ckpt_path.is_file():
+            raise CheckpointError(ckpt_path, "no checkpoint to resume from (--checkpoint-every N writes one; "
+                                             "a run that completes removes it)")
+        ck = load_checkpoint(ckpt_path, config=cfg, intrinsics=seq.intrinsics)
+        extra = ck["extra"]
+        theirs = extra.get("run") if isinstance(extra, dict) else None
+        if not isinstance(theirs, dict) or any(k not in extra for k in ("timings", "reader_skipped", "last_index")):
+            raise CheckpointError(ckpt_path, "not a checkpoint of tifusion reconstruct (no run records)")
+        for key, mine in run_key.items():
+            if theirs.get(key) != mine:
+                raise CheckpointError(ckpt_path, f"was written for another run: {key} {theirs.get(key)!r}, "
+                                                 f"now {mine!r}")
     out.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(out / "run.log", mode="w", encoding="utf-8")
+    for tmp in out.glob(f".{CHECKPOINT_NAME}.*.tmp"):     # a checkpoint write that was killed
+        tmp.unlink(missing_ok=True)
+    handler = logging.FileHandler(out / "run.log", mode="a" if resume else "w", encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger("tifusion")
     root.addHandler(handler)
@@ -148,14 +204,52 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         log.info("sequence %s (%s layout, %d frames), arch %s", seq.path, seq.layout, len(seq), chosen)
         engine = SurfelFusion(cfg, seq.intrinsics)
         timings = []
+        reader_skipped = []          # (index, reason) the reader skipped before the checkpoint resumed from
+        resumed_from = []
+        wall_before = 0.0
+        start = None
+        if ck is not None:
+            restore_checkpoint(ck, engine)
+            extra = ck["extra"]
+            timings = list(extra["timings"])
+            reader_skipped = [(int(i), str(r)) for i, r in extra["reader_skipped"]]
+            wall_before = float(extra.get("wall_s", 0.0))
+            start = int(extra["last_index"]) + 1
+            resumed_from = list(extra.get("resumed_from", []))
+            resumed_from.append({"frame_index": int(extra["last_index"]), "frames_read": len(timings),
+                                 "frames_processed": sum(1 for t in timings if "skipped" not in t)})
+            log.info("resumed from %s: %d frames read up to index %d; going on from index %d", ckpt_path,
+                     len(timings), start - 1, start)
+        n_processed = sum(1 for t in timings if "skipped" not in t)
         n_total = len(seq)
         tty = progress and sys.stderr.isatty()
+
+        def all_reader_skips():
+            # the checkpoint's, then what this session's reader met (gaps found at open come again)
+            seen = dict(reader_skipped)
+            for i, r in seq.skipped:
+                seen.setdefault(i, r)
+            return list(seen.items())
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", SequenceWarning)       # the reader logs each skip too
-            for k, fr in enumerate(seq.frames(prefetch=4)):
+            for fr in seq.frames(prefetch=4, start=start):
                 info = engine.process(fr)
                 info["index"] = int(fr.index)
                 timings.append(info)
+                k = len(timings) - 1
+                if "skipped" not in info:
+                    n_processed += 1
+                    if save_every and n_processed % save_every == 0:
+                        (out / LIVE_DIR).mkdir(exist_ok=True)
+                        write_surfels_ply(out / LIVE_DIR / f"surfels_live_{int(fr.index):05d}.ply",
+                                          engine.surfels.to_numpy(), "live")
+                    if checkpoint_every and n_processed % checkpoint_every == 0:
+                        save_checkpoint(ckpt_path, engine, {
+                            "run": run_key, "timings": timings, "reader_skipped": all_reader_skips(),
+                            "last_index": int(fr.index), "resumed_from": resumed_from,
+                            "wall_s": wall_before + time.perf_counter() - t_start})
+                        log.info("checkpoint after frame %d (%d processed): %s", fr.index, n_processed, ckpt_path)
                 if progress and (tty or k % 10 == 0 or k + 1 == n_total):
                     status = "skipped" if info.get("skipped") else info.get("reinit_reason", "tracked")
                     sys.stderr.write(f"{chr(13) if tty else ''}frame {k + 1}/{n_total} (index {fr.index}): "
@@ -166,14 +260,15 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         if tty:
             sys.stderr.write("\n")
         processed = [t for t in timings if "skipped" not in t]
+        reader_skips = all_reader_skips()
         if not processed:
             raise NoFramesError(seq.path, f"none of the {len(timings)} frames read could be processed "
-                                          f"({len(seq.skipped) + len(engine.skipped)} skipped; see {out / 'run.log'})")
+                                          f"({len(reader_skips) + len(engine.skipped)} skipped; see {out / 'run.log'})")
         state = engine.surfels.to_numpy()
         write_surfels_ply(out / "surfels_ref.ply", state, "ref")
         write_surfels_ply(out / "surfels_live_final.ply", state, "live")
         _write_json(out / "timings.json", timings)
-        skipped = [{"index": i, "reason": r} for i, r in seq.skipped]
+        skipped = [{"index": i, "reason": r} for i, r in reader_skips]
         skipped += [{"index": i, "reason": r} for i, r in engine.skipped]
         intr = seq.intrinsics
         summary = {
@@ -187,9 +282,13 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
             "surfels": int(state["count"]), "nodes": engine.graph.node_count(),
             "dropped_surfels": int(state["dropped"]),
             "ms_per_frame_median": statistics.median([t["total"] for t in processed]) if processed else None,
-            "wall_s": time.perf_counter() - t_start, "config": cfg.to_dict(),
+            "wall_s": wall_before + time.perf_counter() - t_start, "resumed_from": resumed_from,
+            "config": cfg.to_dict(),
         }
         _write_json(out / "run.json", summary)
+        if ckpt_path.exists():
+            ckpt_path.unlink()          # the outputs are complete: nothing is left to resume
+            log.info("removed %s (the run is complete)", ckpt_path)
         log.info("done: %d frames processed, %d skipped, %d surfels, %d nodes", len(processed), len(skipped),
                  summary["surfels"], summary["nodes"])
         return summary
@@ -209,6 +308,8 @@ def format_summary(summary: dict) -> str:
             ("reinitialisations", ", ".join(f"{r['frame']} ({r['reason']})" for r in summary["reinitialisations"])
              or "none"),
             ("wall time", f"{summary['wall_s']:.1f} s")]
+    if summary.get("resumed_from"):
+        rows.append(("resumed after", ", ".join(f"frame {r['frame_index']}" for r in summary["resumed_from"])))
     width = max(len(k) for k, _ in rows)
     lines = [f"{k:<{width}s}  {v}" for k, v in rows]
     for s in summary["skipped"][:10]:

@@ -21,8 +21,14 @@ Per frame (ALGORITHM.md §3.1–3.3), each step a few kernel launches on the con
 Python only orchestrates: no loop over elements, and host reads are the few counts the
 graph-growth step needs (documented there), the per-frame counts of the returned dict and, with
 the quality trigger on, the fusion counters (one small read).
+
+``state_dict()`` / ``load_state_dict()`` capture and restore everything a run carries from one
+frame to the next (``tifusion.checkpoint`` writes it to one file), so a run can stop after any
+frame and go on later as if it had not stopped.
 """
 
+import copy
+import json
 import logging
 import time
 
@@ -32,6 +38,62 @@ from .config import Config
 from .solvers.dualquat import ti_dq_blend4, ti_dq_from_rt, ti_dq_identity, ti_dq_mul, ti_dq_normalize
 
 log = logging.getLogger("tifusion.fusion")
+
+#: Layout version of ``SurfelFusion.state_dict``; ``load_state_dict`` refuses any other.
+STATE_VERSION = 1
+
+# Surfels' 0-D counters beside count and dropped (``Surfels.to_numpy`` holds those two).
+_SURFEL_COUNTERS = ("last_append_start", "last_append_count", "last_removed")
+
+
+def _plain(tree):
+    """``tree`` as JSON would give it back (tuples become lists): the form compared below."""
+    return json.loads(json.dumps(tree))
+
+
+def _tree_differences(a, b, prefix: str = "") -> list:
+    """Dotted keys where two nested dicts of plain values differ (a key missing on one side too)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in sorted(set(a) | set(b), key=str):
+            where = f"{prefix}.{key}" if prefix else str(key)
+            if key not in a or key not in b:
+                out.append(where)
+            else:
+                out += _tree_differences(a[key], b[key], where)
+        return out
+    return [] if json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True) else [prefix or "(value)"]
+
+
+def _intrinsics_dict(intr):
+    from .io.frames import INTRINSICS_KEYS
+
+    return None if intr is None else {k: getattr(intr, k) for k in INTRINSICS_KEYS}
+
+
+def state_mismatch(state: dict, config=None, intrinsics=None) -> str:
+    """Why ``state`` (a ``SurfelFusion.state_dict``) cannot continue a run with ``config`` (a
+    Config or its ``to_dict()``) on a camera with ``intrinsics`` (an ``Intrinsics`` or its dict),
+    or "" when it can; None skips that check.
+
+    The message names the first kind of mismatch and the keys that differ, on one line.
+    """
+    if not isinstance(state, dict) or "version" not in state:
+        return "not a SurfelFusion state (no version)"
+    if state["version"] != STATE_VERSION:
+        return f"state layout version {state['version']!r}, this tifusion reads version {STATE_VERSION}"
+    want = config.to_dict() if hasattr(config, "to_dict") else config
+    diff = [] if config is None else _tree_differences(_plain(state.get("config")), _plain(want))
+    if diff:
+        more = f" and {len(diff) - 5} more" if len(diff) > 5 else ""
+        return (f"it was saved with a different configuration ({', '.join(diff[:5])}{more} differ)")
+    if intrinsics is not None and state.get("intrinsics") is not None:
+        mine = _intrinsics_dict(intrinsics) if not isinstance(intrinsics, dict) else intrinsics
+        diff = _tree_differences(_plain(state["intrinsics"]), _plain(mine))
+        if diff:
+            pairs = ", ".join(f"{k} {state['intrinsics'].get(k)!r} vs {mine.get(k)!r}" for k in diff)
+            return f"it was saved for other camera intrinsics ({pairs})"
+    return ""
 
 
 @ti.data_oriented
@@ -134,6 +196,8 @@ class SurfelFusion:
         self._last_reinit = 0
         #: (frame index, reason) of the frames ``process`` skipped (too little foreground).
         self.skipped = []
+        #: reinitialisations so far (one per ``reinit_log`` entry).
+        self.reinitialisations = 0
 
     # ---- construction ----------------------------------------------------------------------
     def _build(self, intr):
@@ -308,7 +372,7 @@ class SurfelFusion:
         self.fuser.append_uncovered(self.t)     # what the old graph could not cover joins now
         self.builder.initialise()
         self._rewarp()
-        self.reinitialisations = getattr(self, "reinitialisations", 0) + 1
+        self.reinitialisations += 1
         self.reinit_log.append((self.t, reason))
         self._last_reinit = self.t
 
@@ -329,4 +393,99 @@ class SurfelFusion:
         d = self.surfels.to_numpy()
         return {"position": d["live_pos_conf"][:, :3], "confidence": d["live_pos_conf"][:, 3],
                 "normal": d["live_normal_radius"][:, :3], "radius": d["live_normal_radius"][:, 3]}
+
+    # ---- checkpoints -------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything the next frame depends on, as numpy arrays and plain Python values.
+
+        Keys:
+
+        - ``version`` (``STATE_VERSION``), ``config`` (``Config.to_dict()``), ``intrinsics``
+          (dict of ``tifusion.io.frames.INTRINSICS_KEYS``, or None), ``built`` (bool);
+        - ``counters``: ``t`` (frames processed), ``last_reinit``, ``unexplained``,
+          ``reinitialisations``, ``reinit_log`` [[frame, reason]], ``skipped``
+          [[index, reason]] and ``timings`` (the per-frame dicts ``process`` returned);
+        - when built: ``surfels`` (``Surfels.to_numpy()``: live rows, ``count``, ``dropped``,
+          plus ``last_append_start``/``last_append_count``/``last_removed``), ``graph``
+          (``DeformationGraph.to_numpy()``: nodes, transforms, edges, ``dropped``, r_node) and
+          ``node_index`` (the graph builder's ``PointHashGrid.to_numpy()``: the node positions
+          in cell order with the cell ranges, which the next growth step's coverage tests and
+          the skinning KNN read; restored as saved, not rebuilt, since its cell order follows
+          atomic scheduling).
+
+        Not saved, being rewritten before they are read in every frame: the frame and its maps,
+        the fusion's index map, matches and counters, the node sampler's voxel grid (cleared by
+        every sampling call), the rigid ICP's transform and sums (each solve starts at the
+        identity), the warp solver's matrix, twists and PCG vectors (cleared and cold-started
+        every solve), the reinitialisation's keep flags and the node-growth count.
+        Sizes: surfel rows (count, ...) and node rows (node count, ...); shapes and units as in
+        the containers' ``to_numpy``.
+        """
+        c = {"t": int(self.t), "last_reinit": int(self._last_reinit), "unexplained": float(self.unexplained),
+             "reinitialisations": int(self.reinitialisations),
+             "reinit_log": [[int(t), str(r)] for t, r in self.reinit_log],
+             "skipped": [[None if i is None else int(i), str(r)] for i, r in self.skipped],
+             "timings": _plain(self.timings)}
+        d = {"version": STATE_VERSION, "config": _plain(self.config.to_dict()),
+             "intrinsics": _plain(_intrinsics_dict(self.intrinsics)), "built": bool(self._built), "counters": c}
+        if self._built:
+            s = self.surfels.to_numpy()
+            for name in _SURFEL_COUNTERS:
+                s[name] = int(getattr(self.surfels, name)[None])
+            d["surfels"] = s
+            d["graph"] = self.graph.to_numpy()
+            d["node_index"] = self.builder.knn.grid.to_numpy()
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore a ``state_dict()``: afterwards ``process`` goes on as the saved engine would.
+
+        Works on a fresh engine (its fields are built first, from the saved intrinsics when it
+        was given none) as on one that has run. Raises ValueError, before changing anything,
+        when the state's version, configuration or (when this engine has them) intrinsics
+        differ from this engine's, or when its node index does not match its graph.
+
+        One engine per Taichi runtime: Taichi 1.7's LLVM runtime keeps per-SNode tables for
+        SNode ids below 1024 and an engine takes about 580, so building a second engine beside
+        a live one corrupts the first one's sparse allocators. To restore in the process that
+        saved the state, call ``tifusion.init`` again first (the old engine is then gone).
+        """
+        why = state_mismatch(d, self.config, self.intrinsics)
+        if why:
+            raise ValueError(f"SurfelFusion.load_state_dict: {why}")
+        if d["built"]:
+            for key in ("surfels", "graph", "node_index"):
+                if key not in d:
+                    raise ValueError(f"SurfelFusion.load_state_dict: a built state without {key!r}")
+            if int(d["node_index"]["count"]) != int(d["graph"]["count"]):
+                raise ValueError(f"SurfelFusion.load_state_dict: the node index holds {int(d['node_index']['count'])} "
+                                 f"nodes, the graph {int(d['graph']['count'])}")
+        if self.intrinsics is None and d.get("intrinsics") is not None:
+            from .io.frames import Intrinsics
+
+            self.intrinsics = Intrinsics(**d["intrinsics"])
+        if d["built"] and not self._built:
+            if self.intrinsics is None:
+                raise ValueError("SurfelFusion.load_state_dict: intrinsics are needed (pass them to the constructor)")
+            self._build(self.intrinsics)
+        if d["built"]:
+            s = dict(d["surfels"])
+            counters = {name: int(s.pop(name, 0)) for name in _SURFEL_COUNTERS}
+            self.surfels.from_numpy(s)
+            for name, value in counters.items():
+                getattr(self.surfels, name)[None] = value
+            self.graph.from_numpy(dict(d["graph"]))
+            self.builder.knn.grid.from_numpy(d["node_index"])
+        elif self._built:
+            self.surfels.clear()
+            self.graph.clear()
+            self.builder.build_index(0)
+        c = d["counters"]
+        self.t = int(c["t"])
+        self._last_reinit = int(c["last_reinit"])
+        self.unexplained = float(c["unexplained"])
+        self.reinitialisations = int(c["reinitialisations"])
+        self.reinit_log = [(int(t), str(r)) for t, r in c["reinit_log"]]
+        self.skipped = [(None if i is None else int(i), str(r)) for i, r in c["skipped"]]
+        self.timings = copy.deepcopy(list(c["timings"]))
 

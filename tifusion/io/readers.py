@@ -221,7 +221,10 @@ class Sequence:
         return self._read_record(self._records[int(i)])
 
     def __iter__(self):
-        for rec in self._records:
+        return self._iter_records(self._records)
+
+    def _iter_records(self, records):
+        for rec in records:
             try:
                 frame = self._read_record(rec)
             except SequenceError as err:
@@ -231,7 +234,7 @@ class Sequence:
                 raise
             yield frame
 
-    def frames(self, prefetch: int = 4):
+    def frames(self, prefetch: int = 4, start: int | None = None):
         """Iterate like ``iter(self)``, reading up to ``prefetch`` frames ahead on a thread.
 
         Disk reads and PNG decoding (both release the GIL) then overlap the consumer's GPU
@@ -239,13 +242,17 @@ class Sequence:
         consumer reaches that frame, in the consumer's thread. The returned
         :class:`FramePrefetcher` stops its thread when exhausted, on ``close()``, at the end of
         a ``with`` block, or when dropped (a ``for`` loop left by ``break``).
-        ``prefetch=0`` reads in the calling thread.
+        ``prefetch=0`` reads in the calling thread. ``start``: a frame index; the frames before
+        it are passed over unread (a resumed run goes on after the frames it has done).
         """
         if isinstance(prefetch, bool) or not isinstance(prefetch, int) or prefetch < 0:
             raise ValueError(f"prefetch must be a whole number of frames >= 0, not {prefetch!r}")
+        if start is not None and (isinstance(start, bool) or not isinstance(start, (int, np.integer))):
+            raise TypeError(f"start must be a frame index (an integer) or None, not {start!r}")
+        records = self._records if start is None else [r for r in self._records if r.index >= start]
         if prefetch == 0:
-            return iter(self)
-        return FramePrefetcher(self, prefetch)
+            return self._iter_records(records)
+        return FramePrefetcher(self, prefetch, records)
 
     def gt(self) -> dict | None:
         """The arrays of ``gt.npz`` in the sequence folder, or None when there is none.
@@ -389,14 +396,14 @@ class FramePrefetcher:
     reference to this object, so dropping the iterator closes it.
     """
 
-    def __init__(self, seq: Sequence, depth: int):
+    def __init__(self, seq: Sequence, depth: int, records=None):
         self._seq = seq
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._done = False
         self._thread = threading.Thread(
             target=_produce, name="tifusion-io-prefetch", daemon=True,
-            args=(seq._read_record, list(seq._records), self._queue, self._stop,
+            args=(seq._read_record, list(seq._records if records is None else records), self._queue, self._stop,
                   seq.on_bad_frame == "raise"))
         self._thread.start()
 
