@@ -102,3 +102,68 @@ def test_package_exposes_the_engine():
     from tifusion.surfel_fusion import SurfelFusion
 
     assert tifusion.SurfelFusion is SurfelFusion and tifusion.Config is Config
+
+
+def _video_frames(path):
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    cap.release()
+    return frames
+
+
+def test_render_flag_draws_every_processed_frame(run, tmp_path):
+    """``--render``: one composite per processed frame (PNG and live.mp4), the surfel half shows
+    the person where the depth half has the near body, and a turntable of the reference."""
+    from tifusion import render
+
+    if not render.vulkan_available():
+        pytest.skip("no Vulkan device: GGUI cannot render (apt-get install mesa-vulkan-drivers libvulkan1)")
+    import cv2
+
+    _, seq, _ = run
+    out = tmp_path / "rendered"
+    status = cli.main(["reconstruct", str(seq), "--out", str(out), "--arch", "cpu", "--quiet", "--render",
+                       "--turntable-views", "4", "--set", "capacity.surfels=40000", "--set", "capacity.nodes=2048"])
+    assert status == 0
+    summary = json.loads((out / "run.json").read_text())
+    pngs = sorted((out / "renders" / "frames").glob("frame_*.png"))
+    assert [int(p.stem.split("_")[1]) for p in pngs] == [0, 1, 2, 4, 7]          # the processed frames
+    assert summary["renders"]["frames"] == 5
+    assert len(_video_frames(out / "renders" / "live.mp4")) == 5
+    assert len(_video_frames(out / "renders" / "turntable.mp4")) == 4
+    img = cv2.imread(str(pngs[-1]))[:, :, ::-1]
+    h, w = img.shape[0], img.shape[1] // 2
+    assert (h, w) == (120, 160)
+    left, right = img[:, :w].astype(int), img[:, w:].astype(int)
+    drawn = left.sum(-1) > 30                                   # surfels on the black background
+    assert 200 < drawn.sum() < 0.5 * h * w
+    # the drawn person sits where the depth half is valid (the depth map shows the scene)
+    assert (right[drawn].sum(-1) > 0).mean() > 0.95
+
+
+def test_demo_command_runs_end_to_end(tmp_path):
+    """``tifusion demo`` (small): sequence, reconstruction, renders, metrics and the summary."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "demo"
+    proc = subprocess.run([sys.executable, "-m", "tifusion", "demo", "--out", str(out), "--arch", "cpu",
+                           "--frames", "5", "--size", "320x240", "--quiet"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "surface error mean" in proc.stdout and "frames processed   5 of 5 read" in proc.stdout
+    metrics = json.loads((out / "run" / "metrics.json").read_text())
+    err = metrics["surface"]["mean_of_mean_mm"]
+    assert err is not None and 0.0 < err < 40.0          # garment and object count against the bare body
+    assert (out / "sequence" / "gt.npz").is_file() and (out / "run" / "surfels_ref.ply").is_file()
+    from tifusion import render
+
+    if render.vulkan_available():
+        assert (out / "run" / "renders" / "live.mp4").is_file()

@@ -306,14 +306,19 @@ def _frame_count(flag):
 def _cmd_reconstruct(args) -> int:
     from .checkpoint import CheckpointError
     from .reconstruct import format_summary, reconstruct
+    from .render import RenderUnavailable
+
+    if args.turntable_views < 0:
+        raise UsageError(f"--turntable-views must be >= 0, got {args.turntable_views}")
 
     cfg = _load_config(args.config, args.set)
     try:
         summary = reconstruct(args.sequence, args.out, cfg, arch=args.arch, frames=_parse_frames(args.frames),
                               on_bad_frame=args.on_bad_frame, progress=not args.quiet,
                               checkpoint_every=args.checkpoint_every, resume=args.resume,
-                              save_every=args.save_every)
-    except CheckpointError as exc:
+                              save_every=args.save_every, render=args.render,
+                              render_options={"shade": args.shade, "turntable_views": args.turntable_views})
+    except (CheckpointError, RenderUnavailable) as exc:
         raise UsageError(str(exc)) from None
     print(format_summary(summary))
     print(f"outputs in {args.out}")
@@ -345,8 +350,45 @@ def add_reconstruct_parser(subparsers) -> None:
     p.add_argument("--save-every", type=_frame_count("--save-every"), default=0, metavar="N",
                    help="write the live surfels to OUT/live/surfels_live_INDEX.ply (INDEX: the frame's "
                         "index, 5 digits) every N processed frames (default 0: never)")
+    p.add_argument("--render", action="store_true",
+                   help="draw OUT/renders/ as the run goes: per frame the live surfels beside the input depth "
+                        "(PNGs, live.mp4) and a turntable of the final reference model (needs Vulkan)")
+    p.add_argument("--shade", default="normal", choices=["normal", "color"], help="surfel shading of --render")
+    p.add_argument("--turntable-views", type=int, default=36, metavar="N", help="turntable views of --render")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_cmd_reconstruct)
+
+
+def _cmd_demo(args) -> int:
+    from .demo import main_demo
+    from .render import RenderUnavailable
+
+    if args.frames < 2:
+        raise UsageError(f"--frames must be >= 2, got {args.frames}")
+    if args.size is not None:
+        args.size = _parse_size(args.size)
+        if args.size[0] < 64 or args.size[1] < 48:
+            raise UsageError(f"--size must be at least 64x48, got {args.size[0]}x{args.size[1]}")
+    try:
+        return main_demo(args)
+    except RenderUnavailable as exc:
+        raise UsageError(str(exc)) from None
+
+
+def add_demo_parser(subparsers) -> None:
+    p = subparsers.add_parser("demo", help="the embedded default: synthesise, reconstruct, render, evaluate",
+                              description="Generate a short synthetic RGB-D sequence of the built-in body "
+                                          "(OUT/sequence), reconstruct it (OUT/run), render it (OUT/run/renders) "
+                                          "and evaluate it against its ground truth (OUT/run/metrics.json), "
+                                          "then print a summary table.")
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo; replaced)")
+    p.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
+    p.add_argument("--frames", type=int, default=40, help="frames of the sequence (default 40)")
+    p.add_argument("--size", default=None, metavar="WxH", help="image size (default 320x240)")
+    p.add_argument("--motion", default="wave", help="built-in motion of the sequence (default wave)")
+    p.add_argument("--no-render", action="store_true", help="skip the renders")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_demo)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -443,7 +485,7 @@ def add_eval_parser(subparsers) -> None:
 # Entry point
 
 #: One ``add_parser(subparsers)`` function per top-level command, in help order.
-COMMANDS = [add_body_parser, add_synth_parser, add_reconstruct_parser, add_config_parser,
+COMMANDS = [add_demo_parser, add_body_parser, add_synth_parser, add_reconstruct_parser, add_config_parser,
             add_render_parser, add_eval_parser]
 
 

@@ -133,7 +133,7 @@ def _device_name(arch: str) -> str:
 
 def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=None, on_bad_frame: str = "skip",
                 progress: bool = True, checkpoint_every: int = 0, resume: bool = False,
-                save_every: int = 0) -> dict:
+                save_every: int = 0, render: bool = False, render_options: dict | None = None) -> dict:
     """Run the engine over a sequence folder and write the outputs into ``out`` (module docstring).
 
     Args:
@@ -147,6 +147,11 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         checkpoint_every: write OUT/checkpoint.npz every this many processed frames (0: never).
         resume: continue from OUT/checkpoint.npz (``tifusion.checkpoint.CheckpointError`` when
             there is none or it does not fit this run).
+        render: draw OUT/renders/ as the run goes (``tifusion.video.RunRenderer``: per processed
+            frame the live surfels beside the input depth, PNG + live.mp4; a turntable of the
+            final reference model). A resumed run re-encodes live.mp4 from all the frame PNGs.
+            Needs offline rendering (Vulkan), checked before the run starts.
+        render_options: keyword arguments of ``RunRenderer`` (shade, fps, turntable_views).
         save_every: write OUT/live/surfels_live_{index:05d}.ply every this many processed
             frames (0: never).
 
@@ -167,6 +172,12 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise ValueError(f"{name} must be a whole number of frames >= 0, not {v!r}")
     cfg = config or Config()
+    if render:
+        from .render import RenderUnavailable, vulkan_available
+
+        if not vulkan_available():
+            raise RenderUnavailable("--render needs offline rendering through Vulkan, which is not available here "
+                                    "(on a CPU machine: apt-get install mesa-vulkan-drivers libvulkan1)")
     seq = open_sequence(sequence_path, on_bad_frame=on_bad_frame, frames=frames)
     out = Path(out)
     ckpt_path = out / CHECKPOINT_NAME
@@ -199,8 +210,9 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
     if root.level == logging.NOTSET or root.level > logging.INFO:
         root.setLevel(logging.INFO)
     t_start = time.perf_counter()
+    renderer = None
     try:
-        chosen = init(arch)
+        chosen = _ensure_runtime(arch)
         log.info("sequence %s (%s layout, %d frames), arch %s", seq.path, seq.layout, len(seq), chosen)
         engine = SurfelFusion(cfg, seq.intrinsics)
         timings = []
@@ -222,6 +234,10 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
                      len(timings), start - 1, start)
         n_processed = sum(1 for t in timings if "skipped" not in t)
         n_total = len(seq)
+        if render:
+            from .video import RunRenderer
+
+            renderer = RunRenderer(seq.intrinsics, out, **(render_options or {}))
         tty = progress and sys.stderr.isatty()
 
         def all_reader_skips():
@@ -240,6 +256,8 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
                 k = len(timings) - 1
                 if "skipped" not in info:
                     n_processed += 1
+                    if renderer is not None:
+                        renderer.add_frame(int(fr.index), engine.live_surfels(), fr.depth)
                     if save_every and n_processed % save_every == 0:
                         (out / LIVE_DIR).mkdir(exist_ok=True)
                         write_surfels_ply(out / LIVE_DIR / f"surfels_live_{int(fr.index):05d}.ply",
@@ -268,13 +286,21 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         write_surfels_ply(out / "surfels_ref.ply", state, "ref")
         write_surfels_ply(out / "surfels_live_final.ply", state, "live")
         _write_json(out / "timings.json", timings)
+        renders = None
+        if renderer is not None:
+            ref = {"position": state["ref_pos_conf"][:, :3], "normal": state["ref_normal_radius"][:, :3],
+                   "radius": state["ref_normal_radius"][:, 3], "color": state["color"]}
+            renders = renderer.finish(ref)
+            renderer.close()
+            if resumed_from:
+                renders["live_mp4"] = _encode_frames(renderer.frames_dir, renders["live_mp4"], renderer.fps)
         skipped = [{"index": i, "reason": r} for i, r in reader_skips]
         skipped += [{"index": i, "reason": r} for i, r in engine.skipped]
         intr = seq.intrinsics
         summary = {
             "tifusion": __version__, "taichi": ".".join(str(v) for v in ti.__version__),
             "numpy": np.__version__, "python": platform.python_version(), "arch": chosen,
-            "device": _device_name(chosen), "sequence": str(seq.path), "layout": seq.layout,
+            "device": _device_name(chosen), "sequence": str(Path(seq.path).resolve()), "layout": seq.layout,
             "intrinsics": {k: getattr(intr, k) for k in ("width", "height", "fx", "fy", "cx", "cy",
                                                          "depth_scale", "depth_min", "depth_max", "fps")},
             "frames_read": len(timings), "frames_processed": len(processed), "skipped": skipped,
@@ -283,6 +309,9 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
             "dropped_surfels": int(state["dropped"]),
             "ms_per_frame_median": statistics.median([t["total"] for t in processed]) if processed else None,
             "wall_s": wall_before + time.perf_counter() - t_start, "resumed_from": resumed_from,
+            "renders": None if renders is None else {"live_mp4": renders["live_mp4"],
+                                                     "frames": len(renders["frames"]),
+                                                     "turntable_mp4": renders["turntable_mp4"]},
             "config": cfg.to_dict(),
         }
         _write_json(out / "run.json", summary)
@@ -293,9 +322,43 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
                  summary["surfels"], summary["nodes"])
         return summary
     finally:
+        if renderer is not None:
+            renderer.close()            # an interrupted run drops its unfinished live.mp4
         root.removeHandler(handler)
         root.setLevel(old_level)
         handler.close()
+
+
+def _ensure_runtime(arch: str) -> str:
+    """The running Taichi arch when it satisfies ``arch`` ("auto" takes any), else ``init(arch)``.
+
+    Re-initialising would invalidate every field built before (a body model the caller holds,
+    say), so a running runtime is reused."""
+    from taichi.lang import impl as ti_impl
+
+    from . import init
+    from .runtime import current_arch
+
+    cur = current_arch()
+    if cur is not None and ti_impl.get_runtime().prog is not None and arch in ("auto", cur):
+        return cur
+    return init(arch)
+
+
+def _encode_frames(frames_dir: Path, mp4: Path, fps: float) -> Path:
+    """Re-encode ``mp4`` from every ``frame_*.png`` in ``frames_dir`` in name order (a resumed
+    run's renders: frames drawn before the interruption are only on disk as PNGs)."""
+    import cv2
+
+    from .video import Mp4Writer
+
+    with Mp4Writer(mp4, fps) as writer:
+        for png in sorted(Path(frames_dir).glob("frame_*.png")):
+            img = cv2.imread(str(png), cv2.IMREAD_COLOR)
+            if img is None:
+                raise OSError(f"{png}: not a readable PNG")
+            writer.write(img[:, :, ::-1])
+    return writer.path
 
 
 def format_summary(summary: dict) -> str:
