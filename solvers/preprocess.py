@@ -348,6 +348,10 @@ def _func_best_label(key):
     return lab
 
 
+# Pixels per thread in the counting passes (see the end of _kernel_preprocess).
+_COUNT_CHUNK = 64
+
+
 @ti.kernel
 def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32, depth_far: ti.f32,
                        bl_radius: ti.i32, bl_space: ti.f32, bl_range: ti.f32,
@@ -394,7 +398,6 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
         if zf > 0.0:
             v = ti_backproject(ti.cast(j, ti.f32), ti.cast(i, ti.f32), zf, frame.intrinsics[None])
             level = PIXEL_VERTEX
-            frame.n_valid[None] += 1
         frame.vertex[i, j] = v
         frame.valid[i, j] = ti.cast(level, ti.u8)
         has_mask = frame.has_mask[None]
@@ -449,7 +452,6 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
                     nrm = n
                     radius = ti_surfel_radius(zc, n[2], pitch, r_scale, r_min_nz)
                     level = PIXEL_SURFEL
-                    frame.n_surfel[None] += 1
         frame.normal[i, j] = nrm
         frame.radius[i, j] = radius
         frame.valid[i, j] = ti.cast(level, ti.u8)
@@ -465,11 +467,23 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
                     lab = frame.fg_label[lab]
                 frame.fg_label[p] = lab
     # check (a link left between two labels: not converged) and component sizes at the roots
-    for p in range(H * W):
-        _func_visit_links(frame, p, fg_jump, False)
-        lab = frame.fg_label[p]
-        if lab >= 0:
-            ti.atomic_add(frame.fg_count[lab], 1)
+    # (contiguous runs of _COUNT_CHUNK pixels per thread: a run of one label costs one atomic)
+    for c in range((H * W + _COUNT_CHUNK - 1) // _COUNT_CHUNK):
+        run_lab = -1
+        run_n = 0
+        for k in range(_COUNT_CHUNK):
+            p = c * _COUNT_CHUNK + k
+            if p < H * W:
+                _func_visit_links(frame, p, fg_jump, False)
+                lab = frame.fg_label[p]
+                if lab != run_lab:
+                    if run_lab >= 0:
+                        ti.atomic_add(frame.fg_count[run_lab], run_n)
+                    run_lab = lab
+                    run_n = 0
+                run_n += 1
+        if run_lab >= 0:
+            ti.atomic_add(frame.fg_count[run_lab], run_n)
     # the largest component, ties to the smallest root, in one i64 atomic_max:
     # key = size · 2³² + (2³¹ − 1 − root)
     for p in range(H * W):
@@ -482,7 +496,30 @@ def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32,
             best = _func_best_label(frame.fg_best_key[None])
             f = 1 if (best >= 0 and frame.fg_label[i * W + j] == best) else 0
             frame.foreground[i, j] = ti.cast(f, ti.u8)
-        frame.n_foreground[None] += f
+    # the counts: per-thread partial sums over _COUNT_CHUNK interleaved pixels, one atomic each
+    # (a per-pixel atomic into one scalar serialises on a GPU: ~0.3 ms at 640x480)
+    nt = ti.static((H * W + _COUNT_CHUNK - 1) // _COUNT_CHUNK)
+    for c in range(nt):
+        nv = 0
+        ns = 0
+        nf = 0
+        for k in range(_COUNT_CHUNK):
+            p = c + k * nt
+            if p < H * W:
+                a = p // W
+                b = p - a * W
+                lv = ti.cast(frame.valid[a, b], ti.i32)
+                if lv >= PIXEL_VERTEX:
+                    nv += 1
+                if lv == PIXEL_SURFEL:
+                    ns += 1
+                nf += ti.cast(frame.foreground[a, b], ti.i32)
+        if nv > 0:
+            frame.n_valid[None] += nv
+        if ns > 0:
+            frame.n_surfel[None] += ns
+        if nf > 0:
+            frame.n_foreground[None] += nf
     frame.fg_best_count[None] = ti.cast(frame.fg_best_key[None] >> 32, ti.i32)
     frame.fg_best_label[None] = _func_best_label(frame.fg_best_key[None])
 

@@ -112,6 +112,9 @@ log = logging.getLogger("tifusion.warp_solver")
 _SLOT_PAIRS = [(a, b) for a in range(K_NODES) for b in range(a, K_NODES)]
 N_SLOT_PAIRS = len(_SLOT_PAIRS)         # 10
 
+# Surfels per thread in the data term's residual loop (per-thread partial sums of the energy).
+_DATA_CHUNK = 32
+
 # ``report`` layout: iterations, energy, data energy, reg energy, pairs, dropped blocks.
 _REPORT_LEN = 6
 
@@ -466,39 +469,51 @@ class WarpSolver:
         G = self.graph
         W = ti.static(frame.width)
         s2 = sigma * sigma
-        for i in range(ti.min(S.count[None], S.capacity)):
-            pix = -1
-            if i < S.count[None]:
-                pc = S.ref_pos_conf[i]
-                if pc[3] >= c_min:
-                    idx = S.node_ids[i]
-                    Q, sw = self._func_signed_blend(idx, S.node_weights[i])
-                    if ti_dq_real(Q).norm() > DQ_NORM_EPS:
-                        U = ti_dq_normalize(Q)
-                        v = ti_dq_transform_point(U, _func_xyz(pc))
-                        n = ti_dq_transform_normal(U, _func_xyz(S.ref_normal_radius[i]))
-                        pix = ti_projective_partner(frame, v, n, max_d2, min_dot, only_fg)
-                        if pix >= 0:
-                            a = pix // W
-                            b = pix - a * W
-                            m = frame.normal[a, b]
-                            r = m.dot(v - frame.vertex[a, b])
-                            q = s2 / (r * r + s2)
-                            w = q * q
-                            self.energy_data[None] += r * r * q
-                            self.pairs[None] += 1
-                            self.data_residual[i] = r
-                            self.data_weight[i] = w
-                            c = v.cross(m)
-                            g = ti.Vector([c[0], c[1], c[2], m[0], m[1], m[2]])
-                            for k in ti.static(range(K_NODES)):
-                                J = ti.Vector([0.0] * 6)
-                                if idx[k] >= 0:
-                                    J = sw[k] * ti_blend_twist_pullback(Q, G.dq[idx[k]], g)
-                                    if assemble != 0:
-                                        self.rhs[idx[k]] += (-lam * w * r) * J
-                                self.data_jacobian[i, k] = J
-            self.data_pixel[i] = pix
+        # Per-thread partial sums over _DATA_CHUNK interleaved surfels, one atomic per thread
+        # and scalar, on a static grid (see the note above the block loop).
+        nt = ti.static((S.capacity + _DATA_CHUNK - 1) // _DATA_CHUNK)
+        for chunk in range(nt):
+            e_acc = ti.cast(0.0, self.energy_data.dtype)
+            n_acc = 0
+            for kk in range(_DATA_CHUNK):
+                i = chunk + kk * nt
+                if i >= ti.min(S.count[None], S.capacity):
+                    break
+                pix = -1
+                if i < S.count[None]:
+                    pc = S.ref_pos_conf[i]
+                    if pc[3] >= c_min:
+                        idx = S.node_ids[i]
+                        Q, sw = self._func_signed_blend(idx, S.node_weights[i])
+                        if ti_dq_real(Q).norm() > DQ_NORM_EPS:
+                            U = ti_dq_normalize(Q)
+                            v = ti_dq_transform_point(U, _func_xyz(pc))
+                            n = ti_dq_transform_normal(U, _func_xyz(S.ref_normal_radius[i]))
+                            pix = ti_projective_partner(frame, v, n, max_d2, min_dot, only_fg)
+                            if pix >= 0:
+                                a = pix // W
+                                b = pix - a * W
+                                m = frame.normal[a, b]
+                                r = m.dot(v - frame.vertex[a, b])
+                                q = s2 / (r * r + s2)
+                                w = q * q
+                                e_acc += r * r * q
+                                n_acc += 1
+                                self.data_residual[i] = r
+                                self.data_weight[i] = w
+                                c = v.cross(m)
+                                g = ti.Vector([c[0], c[1], c[2], m[0], m[1], m[2]])
+                                for k in ti.static(range(K_NODES)):
+                                    J = ti.Vector([0.0] * 6)
+                                    if idx[k] >= 0:
+                                        J = sw[k] * ti_blend_twist_pullback(Q, G.dq[idx[k]], g)
+                                        if assemble != 0:
+                                            self.rhs[idx[k]] += (-lam * w * r) * J
+                                    self.data_jacobian[i, k] = J
+                self.data_pixel[i] = pix
+            if n_acc > 0:
+                self.energy_data[None] += e_acc
+                self.pairs[None] += n_acc
         # The blocks: one thread per (pair, slot pair), so add_block is inlined once. Surfel loops
         # run to the live count (read on the device), not over the 500 000-row capacity; node
         # loops keep the static node capacity with guards (a runtime bound makes the CUDA
