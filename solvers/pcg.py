@@ -891,9 +891,10 @@ class PCGSolver:
         slots of this iteration's parity while the next one's are zero.
         """
         op.accumulate_apply_dot_func(self.p, self.Ap, self.active, self.scalars, self.parity, _S_PAP)
-        lam_ = ti.cast(lam, self.dtype)
+        # (λ is cast inside each loop: a local defined between two loops would be a serial task)
         for i in range(self.capacity_rows):
             if i < self.n[None] and self.active[None] != 0:
+                lam_ = ti.cast(lam, self.dtype)
                 s = self.parity[None]
                 den = self.scalars[s, _S_PAP] + lam_ * self.scalars[s, _S_PP]
                 if den > 0:
@@ -909,6 +910,7 @@ class PCGSolver:
                 self.Ap[i] = ti.Vector.zero(self.dtype, self.block_size)
         for i in range(self.capacity_rows):
             if i < self.n[None] and self.active[None] != 0:
+                lam_ = ti.cast(lam, self.dtype)
                 s = self.parity[None]
                 den = self.scalars[s, _S_PAP] + lam_ * self.scalars[s, _S_PP]
                 if den > 0:
@@ -920,6 +922,7 @@ class PCGSolver:
                     self.p[i] = p
                     self.scalars[1 - s, _S_PP] += p.dot(p)
         if self.active[None] != 0:
+            lam_ = ti.cast(lam, self.dtype)
             s = self.parity[None]
             t = 1 - s
             den = self.scalars[s, _S_PAP] + lam_ * self.scalars[s, _S_PP]
