@@ -511,6 +511,12 @@ class BlockSparseMatrix:
         no = ti.static(out.shape[0])
         for i in range(ti.min(self.n_rows[None], no)):
             out[i] = ti.Matrix.zero(out.dtype, self.block_size, self.block_size)
+        self.diagonal_pairs_func(out)
+
+    @ti.func
+    def diagonal_pairs_func(self, out: ti.template()):
+        """out[i] = A_ii for every row with a diagonal pair (others untouched); one top-level loop."""
+        no = ti.static(out.shape[0])
         for p in range(ti.min(self.n_pairs[None], self.capacity_pairs)):
             i = self.pair_row[p]
             if i == self.pair_col[p] and i < no:
@@ -877,6 +883,69 @@ class PCGSolver:
                 self.scalars[0, _S_PP] += self.p[i].dot(self.p[i])
 
     @ti.func
+    def _func_begin_cold_lean(self, op: ti.template(), b: ti.template(), lam, tol2):
+        """The cold-start set-up of the lean iteration (``_func_load`` with x0 = 0, the diagonal
+        blocks, ``_func_start`` and ``_func_start_lean``) in five device tasks instead of
+        eleven: serial counters; per row x = 0, r = b, bᵀb, A_ii = 0; per diagonal pair A_ii;
+        per row M⁻¹, z = p = M⁻¹r, Ap = 0 and the sums rᵀz, rᵀr, pᵀp; serial flags. ``op`` offers
+        ``diagonal_pairs_func`` and ``accumulate_apply_dot_func``."""
+        cap = ti.static(min(self.capacity_rows, b.shape[0]))
+        n = op.n_rows[None]
+        self.status[None] = 0
+        if n > cap:
+            n = cap
+            self.status[None] = _STATUS_ROWS_EXCEEDED
+        self.n[None] = ti.max(n, 0)
+        self.warm[None] = 0
+        self.bb[None] = 0
+        self.rz[None] = 0
+        self.rr[None] = 0
+        for k in ti.static(range(_N_SLOTS)):
+            self.scalars[0, k] = 0
+            self.scalars[1, k] = 0
+        self.parity[None] = 0
+        for i in range(cap):
+            if i < self.n[None]:
+                self.x[i] = ti.Vector.zero(self.dtype, self.block_size)
+                bi = ti.cast(b[i], self.dtype)
+                self.r[i] = bi
+                self.bb[None] += bi.dot(bi)
+                self.diag[i] = ti.Matrix.zero(self.dtype, self.block_size, self.block_size)
+        op.diagonal_pairs_func(self.diag)
+        for i in range(self.capacity_rows):
+            if i < self.n[None]:
+                lam_ = ti.cast(lam, self.dtype)
+                D = self.diag[i]
+                for k in ti.static(range(self.block_size)):
+                    D[k, k] += lam_
+                Minv = ti_spd_block_inverse(D)
+                self.Minv[i] = Minv
+                r = self.r[i]
+                z = Minv @ r
+                self.z[i] = z
+                self.p[i] = z
+                self.Ap[i] = ti.Vector.zero(self.dtype, self.block_size)
+                self.rz[None] += r.dot(z)
+                self.rr[None] += r.dot(r)
+                self.scalars[0, _S_PP] += z.dot(z)
+        self.iterations[None] = 0
+        self.converged[None] = 0
+        self.active[None] = 1
+        bb = self.bb[None]
+        if bb > 0:
+            self.residual[None] = ti.sqrt(self.rr[None] / bb)
+            if self.rr[None] <= ti.cast(tol2, self.dtype) * bb:
+                self.active[None] = 0
+                self.converged[None] = 1
+        else:
+            self.residual[None] = 0          # b = 0: x = 0 is the solution (and x is 0)
+            self.active[None] = 0
+            self.converged[None] = 1
+        self.history[0] = self.residual[None]
+        self.n_loop[None] = self.n[None] * self.active[None]
+        self.scalars[0, _S_RZ] = self.rz[None]
+
+    @ti.func
     def _func_iteration_lean(self, op: ti.template(), lam, tol2, check_every):
         """One PCG iteration in four device tasks (``op`` offers ``accumulate_apply_dot_func``):
 
@@ -977,6 +1046,10 @@ class PCGSolver:
         self._func_start_lean(lam, tol2)
 
     @ti.kernel
+    def _kernel_begin_cold_lean(self, op: ti.template(), b: ti.template(), lam: ti.f64, tol2: ti.f64):
+        self._func_begin_cold_lean(op, b, lam, tol2)
+
+    @ti.kernel
     def _kernel_iterate_lean(self, op: ti.template(), lam: ti.f64, tol2: ti.f64, check_every: ti.i32):
         self._func_iteration_lean(op, lam, tol2, check_every)
 
@@ -1005,8 +1078,10 @@ class PCGSolver:
     # ------------------------------------------------------------------------ host API
     @staticmethod
     def is_lean(op) -> bool:
-        """True when the operator is fused and also offers ``accumulate_apply_dot_func``."""
-        return PCGSolver.is_fused(op) and hasattr(op, "accumulate_apply_dot_func")
+        """True when the operator is fused and also offers ``accumulate_apply_dot_func`` and
+        ``diagonal_pairs_func``."""
+        return (PCGSolver.is_fused(op) and hasattr(op, "accumulate_apply_dot_func")
+                and hasattr(op, "diagonal_pairs_func"))
 
     @staticmethod
     def is_fused(op) -> bool:
@@ -1030,7 +1105,10 @@ class PCGSolver:
         every = int(o.check_every)
         warm = 1 if warm_start else 0
         if self.is_lean(op):
-            self._kernel_begin_lean(op, b, x, warm, lam, tol2)
+            if warm_start:
+                self._kernel_begin_lean(op, b, x, warm, lam, tol2)
+            else:
+                self._kernel_begin_cold_lean(op, b, lam, tol2)
             for _ in range(int(o.max_iterations)):           # launches only, no host read
                 self._kernel_iterate_lean(op, lam, tol2, every)
         elif self.is_fused(op):

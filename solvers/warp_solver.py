@@ -616,9 +616,7 @@ class WarpSolver:
     @ti.kernel
     def _kernel_step_begin(self, lam: ti.f64, tol2: ti.f64, n: ti.template()):
         """PCG set-up (cold start, block-Jacobi preconditioner) and its first ``n`` iterations."""
-        self.pcg._func_load(self.matrix.n_rows, self.rhs, self.twist, 0)
-        self.matrix.diagonal_blocks_func(self.pcg.diag)
-        self.pcg._func_start_lean(lam, tol2)
+        self.pcg._func_begin_cold_lean(self.matrix, self.rhs, lam, tol2)
         self._func_pcg_iterations(lam, tol2, n)
 
     @ti.kernel
