@@ -468,7 +468,6 @@ class WarpSolver:
         S = self.surfels
         G = self.graph
         W = ti.static(frame.width)
-        s2 = sigma * sigma
         # Per-thread partial sums over _DATA_CHUNK interleaved surfels, one atomic per thread
         # and scalar, on a static grid (see the note above the block loop).
         nt = ti.static((S.capacity + _DATA_CHUNK - 1) // _DATA_CHUNK)
@@ -495,6 +494,7 @@ class WarpSolver:
                                 b = pix - a * W
                                 m = frame.normal[a, b]
                                 r = m.dot(v - frame.vertex[a, b])
+                                s2 = sigma * sigma       # (a local between loops: a serial task)
                                 q = s2 / (r * r + s2)
                                 w = q * q
                                 e_acc += r * r * q
@@ -541,13 +541,20 @@ class WarpSolver:
                     self.matrix.add_block(ka, kb, M)
 
     @ti.func
-    def _func_reg_term(self, assemble, lam):
-        """E_reg: energy and (``assemble``) rhs and the (i, i), (j, j), (i, j) blocks of every edge."""
+    def _func_reg_term(self, assemble, lam, mu_rot):
+        """E_reg: energy and (``assemble``) rhs and the (i, i), (j, j), (i, j) blocks of every edge;
+        with ``mu_rot`` > 0 also the rotation damping μ on each live node's ω diagonal (edge
+        slot 0's thread adds it, so it costs no loop of its own)."""
         G = self.graph
         NB = ti.static(NODE_NEIGHBOURS)
         for t in range(G.capacity * NB):
             j = t // NB
             e = t - j * NB
+            if e == 0 and assemble != 0 and mu_rot > 0 and j < G.count[None]:
+                D = ti.Matrix.zero(ti.f32, 6, 6)
+                for a in ti.static(range(3)):
+                    D[a, a] = mu_rot
+                self.matrix.add_block(j, j, D)
             if j < G.count[None]:
                 i, r, pi, pj = self._func_reg_edge(j, e)
                 if i >= 0:
@@ -592,14 +599,7 @@ class WarpSolver:
         for k in range(G.capacity):
             self.rhs[k] = ti.Vector([0.0] * 6)
         self._func_data_term(frame, assemble, lam_data, sigma, max_dist * max_dist, min_dot, c_min, only_fg)
-        self._func_reg_term(assemble, lam_reg)
-        if assemble != 0 and mu_rot > 0:
-            D = ti.Matrix.zero(ti.f32, 6, 6)
-            for a in ti.static(range(3)):
-                D[a, a] = mu_rot
-            for k in range(G.capacity):
-                if k < G.count[None]:
-                    self.matrix.add_block(k, k, D)
+        self._func_reg_term(assemble, lam_reg, mu_rot)
         if it < self.history_capacity:
             self.history_data[it] = ti.cast(self.energy_data[None], ti.f64)
             self.history_reg[it] = ti.cast(self.energy_reg[None], ti.f64)
