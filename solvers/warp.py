@@ -148,6 +148,23 @@ def _kernel_warp_surfels(start: ti.i32, count: ti.i32, ref_position: ti.template
 
 
 @ti.kernel
+def _kernel_warp_counted(ref_position: ti.template(), ref_normal: ti.template(), node_index: ti.template(),
+                         node_weight: ti.template(), node_dq: ti.template(), live_position: ti.template(),
+                         live_normal: ti.template(), surfel_count: ti.template(), node_position: ti.template(),
+                         node_live_position: ti.template(), node_count: ti.template()):
+    """Surfels [0, surfel_count) and nodes [0, node_count) warped, the counts read on the device."""
+    for i in range(ref_position.shape[0]):
+        if i < surfel_count[None]:
+            q = _func_blend(node_dq, node_index[i], node_weight[i])
+            _func_store(live_position, ref_position, i, ti_dq_transform_point(q, _func_xyz(ref_position[i])))
+            _func_store(live_normal, ref_normal, i, ti_dq_transform_normal(q, _func_xyz(ref_normal[i])))
+    for k in range(node_position.shape[0]):
+        if k < node_count[None]:
+            _func_store(node_live_position, node_position, k,
+                        ti_dq_transform_point(node_dq[k], _func_xyz(node_position[k])))
+
+
+@ti.kernel
 def _kernel_node_weights(start: ti.i32, count: ti.i32, points: ti.template(), node_index: ti.template(),
                          node_position: ti.template(), inv_two_r2: ti.f32, node_weight: ti.template()):
     """Rows start..start+count−1: node_weight[i] = normalised Gaussian weights to the slots' nodes."""
@@ -211,6 +228,28 @@ def _rows(start, count, *fields):
 def _inv_two_r2(options):
     opts = (options or WarpOptions()).validate()
     return 1.0 / (2.0 * opts.node_radius ** 2)
+
+
+def warp_counted(ref_position, ref_normal, node_index, node_weight, node_dq, live_position, live_normal,
+                 surfel_count, node_position, node_live_position, node_count) -> None:
+    """``warp_surfels`` and ``warp_nodes`` of every live surfel and node in one launch, with the
+    live counts given as 0-D i32 fields (read on the device: no host read)."""
+    _kernel_warp_counted(ref_position, ref_normal, node_index, node_weight, node_dq, live_position, live_normal,
+                         surfel_count, node_position, node_live_position, node_count)
+
+
+@ti.kernel
+def _kernel_warp_nodes_counted(node_position: ti.template(), node_dq: ti.template(),
+                               node_live_position: ti.template(), node_count: ti.template()):
+    for k in range(node_position.shape[0]):
+        if k < node_count[None]:
+            _func_store(node_live_position, node_position, k,
+                        ti_dq_transform_point(node_dq[k], _func_xyz(node_position[k])))
+
+
+def warp_nodes_counted(node_position, node_dq, node_live_position, node_count) -> None:
+    """``warp_nodes`` of nodes [0, node_count) with the count a 0-D i32 field (no host read)."""
+    _kernel_warp_nodes_counted(node_position, node_dq, node_live_position, node_count)
 
 
 def warp_surfels(ref_position, ref_normal, node_index, node_weight, node_dq, live_position, live_normal,

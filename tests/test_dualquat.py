@@ -419,6 +419,36 @@ def test_warp_nodes_matches_numpy(rig, random_graph):
     assert np.linalg.norm(ref - d["g"], axis=1).min() > 1e-3
 
 
+def test_counted_warps_match_numpy_and_stop_at_the_counts(rig, random_graph):
+    """``warp_counted`` / ``warp_nodes_counted`` (counts in 0-D fields, read on the device):
+    the rows below the counts match the numpy warp, the rows at or above them are untouched."""
+    d = random_graph
+    n, m = len(d["v"]), len(d["g"])
+    ns, nm = n - 7, m - 3
+    load(rig, d)
+    sentinel = np.full((rig["live_pos"].shape[0], rig["live_pos"].n), 7.0, np.float32)
+    rig["live_pos"].from_numpy(sentinel)
+    node_sentinel = np.full((rig["node_live"].shape[0], rig["node_live"].n), 7.0, np.float32)
+    rig["node_live"].from_numpy(node_sentinel)
+    sc, nc = ti.field(ti.i32, shape=()), ti.field(ti.i32, shape=())
+    sc[None], nc[None] = ns, nm
+    wp.warp_counted(rig["ref_pos"], rig["ref_nrm"], rig["idx"], rig["w"], rig["node_dq"], rig["live_pos"],
+                    rig["live_nrm"], sc, rig["node_pos"], rig["node_live"], nc)
+    ref_p, ref_n = wp.np_warp_surfels(*f64(d, "v", "n", "idx", "w", "node_dq"))
+    ref_g = wp.np_warp_nodes(*f64(d, "g", "node_dq"))
+    got = get(rig["live_pos"], n)
+    assert np.abs(got[:ns] - ref_p[:ns]).max() <= TOL_F32 * max(1.0, np.abs(ref_p).max())
+    assert np.abs(get(rig["live_nrm"], ns) - ref_n[:ns]).max() <= TOL_F32
+    assert np.all(got[ns:] == 7.0)
+    live_g = get(rig["node_live"], m)
+    assert np.abs(live_g[:nm] - ref_g[:nm]).max() <= TOL_F32 * max(1.0, np.abs(ref_g).max())
+    assert np.all(live_g[nm:] == 7.0)
+    rig["node_live"].from_numpy(node_sentinel)
+    wp.warp_nodes_counted(rig["node_pos"], rig["node_dq"], rig["node_live"], nc)
+    live_g2 = get(rig["node_live"], m)
+    assert np.array_equal(live_g2[:nm], live_g[:nm]) and np.all(live_g2[nm:] == 7.0)
+
+
 def test_warp_then_inverse_same_weights(rig, random_graph):
     """With the forward warp's own slots and weights the inverse is exact up to float32 rounding:
     every surfel returns within TOL_ROUND_TRIP_M, every normal within TOL_F32."""

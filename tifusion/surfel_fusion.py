@@ -159,6 +159,22 @@ class _Reinit:
 
 
 @ti.data_oriented
+class _Counts:
+    """The per-frame counts packed into one small field, so reading them is one host read."""
+
+    @ti.kernel
+    def gather(self, s: ti.template(), g: ti.template(), out: ti.template()):
+        out[0] = s.count[None]
+        out[1] = g.count[None]
+        out[2] = s.dropped[None]
+        out[3] = g.dropped[None]
+
+    @ti.kernel
+    def copy_node_count(self, g: ti.template(), out: ti.template()):
+        out[None] = g.count[None]
+
+
+@ti.data_oriented
 class _RigidFold:
     """Left-multiplies every node transform by the rigid ICP transform (one launch)."""
 
@@ -217,6 +233,9 @@ class SurfelFusion:
         self.fuser = SurfelFuser(self.surfels, self.graph, self.frame, c.fusion)
         self.icp = RigidICP(c.rigid_icp)
         self._fold = _RigidFold()
+        self._counts_kernel = _Counts()
+        #: (4,) i32: live surfels, live nodes, dropped surfels, dropped nodes (one read per frame).
+        self._counts = ti.field(ti.i32, shape=4)
         self._reinit = _Reinit()
         self._keep = ti.field(ti.i32, shape=c.capacity.surfels)
         self._count_before = ti.field(ti.i32, shape=())
@@ -232,16 +251,13 @@ class SurfelFusion:
 
     # ---- per frame ---------------------------------------------------------------------------
     def _rewarp(self):
-        from tifusion.solvers.warp import warp_nodes, warp_surfels
+        """Every live surfel and node warped from the current transforms: one launch, the live
+        counts read on the device."""
+        from tifusion.solvers.warp import warp_counted
 
         s, g = self.surfels, self.graph
-        n = s.live_count()
-        if n:
-            warp_surfels(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, g.dq,
-                         s.live_pos_conf, s.live_normal_radius, 0, n)
-        m = g.node_count()
-        if m:
-            warp_nodes(g.ref_pos, g.dq, g.live_pos, 0, m)
+        warp_counted(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, g.dq,
+                     s.live_pos_conf, s.live_normal_radius, s.count, g.ref_pos, g.live_pos, g.count)
 
     def process(self, frame) -> dict:
         """Advance one frame; returns a dict of per-stage milliseconds and counts.
@@ -300,14 +316,13 @@ class SurfelFusion:
             t4 = time.perf_counter()
             start, count = self.surfels.last_append_range()
             if count:
-                self._count_before[None] = self.graph.node_count()
+                self._counts_kernel.copy_node_count(self.graph, self._count_before)    # no host read
                 self.builder.grow(start, count, node_init=self._node_init)
-                from tifusion.solvers.warp import warp_nodes, warp_surfels
+                from tifusion.solvers.warp import warp_nodes_counted, warp_surfels
 
                 warp_surfels(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, self.graph.dq,
                              s.live_pos_conf, s.live_normal_radius, start, count)
-                m = self.graph.node_count()
-                warp_nodes(self.graph.ref_pos, self.graph.dq, self.graph.live_pos, 0, m)
+                warp_nodes_counted(self.graph.ref_pos, self.graph.dq, self.graph.live_pos, self.graph.count)
             sync()
             tm["graph"] = time.perf_counter() - t4
             reason = self._reinit_reason()
@@ -319,8 +334,9 @@ class SurfelFusion:
         ti.sync()
         tm["total"] = time.perf_counter() - t0
         out = {k: 1e3 * v for k, v in tm.items()}
-        out.update(frame=self.t, surfels=self.surfels.live_count(), nodes=self.graph.node_count(),
-                   dropped_surfels=int(self.surfels.dropped[None]), dropped_nodes=int(self.graph.dropped[None]))
+        self._counts_kernel.gather(self.surfels, self.graph, self._counts)
+        n_s, n_n, d_s, d_n = (int(v) for v in self._counts.to_numpy())      # one host read
+        out.update(frame=self.t, surfels=n_s, nodes=n_n, dropped_surfels=d_s, dropped_nodes=d_n)
         for key, what, cap in (("dropped_surfels", "surfels", self.config.capacity.surfels),
                                ("dropped_nodes", "nodes", self.config.capacity.nodes)):
             before = self.timings[-1][key] if self.timings else 0
