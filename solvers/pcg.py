@@ -1023,27 +1023,22 @@ class PCGSolver:
     # ------------------------------------------------------------------------ kernels
     @ti.kernel
     def _kernel_begin_fused(self, op: ti.template(), b: ti.template(), x: ti.template(), warm: ti.i32,
-                            lam: ti.f64, tol2: ti.f64):
-        """Set-up with a fused operator: load, diagonal blocks, A x0 (warm start only), start."""
+                            lam: ti.f64, tol2: ti.f64, lean: ti.template()):
+        """Set-up with a fused operator: load, diagonal blocks, A x0 (warm start only), start
+        (with ``lean``, also the lean iteration's state: ``_func_start_lean``)."""
         self._func_load(op.n_rows, b, x, warm)
         op.diagonal_blocks_func(self.diag)
         op.apply_func(self.x, self.Ap, self.warm)
-        self._func_start(lam, tol2)
+        if ti.static(lean):
+            self._func_start_lean(lam, tol2)
+        else:
+            self._func_start(lam, tol2)
 
     @ti.kernel
     def _kernel_iterate_fused(self, op: ti.template(), lam: ti.f64, tol2: ti.f64, check_every: ti.i32):
         """One iteration with a fused operator: Ap = A p, then the update."""
         op.apply_func(self.p, self.Ap, self.active)
         self._func_update(lam, tol2, check_every)
-
-    @ti.kernel
-    def _kernel_begin_lean(self, op: ti.template(), b: ti.template(), x: ti.template(), warm: ti.i32,
-                           lam: ti.f64, tol2: ti.f64):
-        """Set-up for the lean iteration: load, diagonal blocks, A x0 (warm start only), start."""
-        self._func_load(op.n_rows, b, x, warm)
-        op.diagonal_blocks_func(self.diag)
-        op.apply_func(self.x, self.Ap, self.warm)
-        self._func_start_lean(lam, tol2)
 
     @ti.kernel
     def _kernel_begin_cold_lean(self, op: ti.template(), b: ti.template(), lam: ti.f64, tol2: ti.f64):
@@ -1106,13 +1101,13 @@ class PCGSolver:
         warm = 1 if warm_start else 0
         if self.is_lean(op):
             if warm_start:
-                self._kernel_begin_lean(op, b, x, warm, lam, tol2)
+                self._kernel_begin_fused(op, b, x, warm, lam, tol2, True)
             else:
                 self._kernel_begin_cold_lean(op, b, lam, tol2)
             for _ in range(int(o.max_iterations)):           # launches only, no host read
                 self._kernel_iterate_lean(op, lam, tol2, every)
         elif self.is_fused(op):
-            self._kernel_begin_fused(op, b, x, warm, lam, tol2)
+            self._kernel_begin_fused(op, b, x, warm, lam, tol2, False)
             for _ in range(int(o.max_iterations)):           # launches only, no host read
                 self._kernel_iterate_fused(op, lam, tol2, every)
         else:
