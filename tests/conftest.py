@@ -38,3 +38,14 @@ def taichi_runtime(request):
 @pytest.fixture(scope="session")
 def rng_seed():
     return 20261213
+
+
+def assert_one_line_error(status, err, needles, context=None):
+    """A CLI failure as users must see it: exit status 2 and one ``tifusion: error:`` line on
+    stderr holding every needle (the input it names)."""
+    assert status == 2, (context, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tifusion: error:"), err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+

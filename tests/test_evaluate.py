@@ -18,6 +18,7 @@ from tifusion import SMPLModel, cli
 from tifusion.evaluate import evaluate, plot_metrics
 from tifusion.reconstruct import surfels_ply_bytes
 from tifusion.synth.scene import SynthOptions, generate
+from conftest import assert_one_line_error
 
 FRAMES = (10, 11, 12)           # the sequence's frame indices (start_index 10)
 SHIFT_M = 0.005
@@ -210,12 +211,7 @@ def test_eval_command(model, gt_seq, clouds, tmp_path, capsys, taichi_runtime):
                           ([str(flat), "--gt", str(seq)], ("body.npz", "(T, K, 3)")),
                           ([str(good), "--gt", str(seq), "--completeness-radius", "0"], ("--completeness-radius",))):
         status = cli.main(["eval", *argv, "--arch", "cpu"])
-        err = capsys.readouterr().err
-        assert status == 2, (argv, err)
-        lines = err.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("tifusion: error:"), err
-        for needle in needles:
-            assert needle in lines[0], (needle, lines[0])
+        assert_one_line_error(status, capsys.readouterr().err, needles, argv)
     assert not (stray / "metrics.json").exists() and not (late / "metrics.json").exists()
     # a good run, in a child process (the command starts Taichi itself)
     res = subprocess.run([sys.executable, "-m", "tifusion", "eval", str(good), "--gt", str(seq), "--arch",

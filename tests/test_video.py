@@ -19,6 +19,7 @@ import pytest
 from tifusion import render, video
 from tifusion.io import Intrinsics, SequenceWriter
 from tifusion.reconstruct import surfels_ply_bytes
+from conftest import assert_one_line_error
 
 W, H = 96, 72
 F = 80.0
@@ -384,12 +385,7 @@ def test_render_command_bad_inputs(run_folder, tmp_path, capsys):
                           ([str(stray)], ("surfels_live_00099.ply", "frame 99")),
                           ([str(outs["saved"]), "--turntable-views", "-1"], ("--turntable-views",))):
         status = cli.main(["render", *argv, "--arch", "cpu"])
-        err = capsys.readouterr().err
-        assert status == 2, (argv, err)
-        lines = err.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("tifusion: error:"), err
-        for needle in needles:
-            assert needle in lines[0], (needle, lines[0])
+        assert_one_line_error(status, capsys.readouterr().err, needles, argv)
     assert not (empty / "renders").exists() and not (stray / "renders").exists()
 
 
