@@ -9,9 +9,12 @@ wrapping ``Kernel.__call__``), host reads of fields per frame, and a memory tabl
 model (surfels + graph at their capacities) against a TSDF volume covering the same bounding box
 at 5 mm voxels (4-byte TSDF + 4-byte weight per voxel, the volumetric baseline).
 
-Stage times sync the device after each stage (``SurfelFusion(profile=True)``), so they add a
-little sync cost each; ``--no-profile`` times whole frames only. The first ``--warmup`` frames
-(kernel compilation) are left out of the medians.
+Prints per-stage medians (upload, preprocess, ...). Stage times sync the device after each stage
+(``SurfelFusion(profile=True)``), so each stage also pays its Python launch overhead and a
+drained pipeline; every other frame therefore runs without those syncs, and its median total
+(``total_unsynced``) is the frame time a user sees (launches overlap device work).
+``--synced-only`` syncs every frame; ``--no-profile`` times whole frames only. The first
+``--warmup`` frames (kernel compilation) are left out of the medians.
 """
 
 import argparse
@@ -69,7 +72,9 @@ def main(argv=None):
     ap.add_argument("--noise", default="kinect", choices=["kinect", "none"])
     ap.add_argument("--seq", default=None, help="an existing sequence (else one is generated)")
     ap.add_argument("--warmup", type=int, default=3)
-    ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--no-profile", action="store_true", help="no per-stage syncs on any frame")
+    ap.add_argument("--synced-only", action="store_true",
+                    help="sync every frame's stages (default: every other frame runs unsynced)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -103,20 +108,27 @@ def main(argv=None):
     cfg = Config()
     fusion = SurfelFusion(cfg, seq.intrinsics, profile=not args.no_profile)
     counter = LaunchCounter()
-    rows, launches, reads = [], [], []
+    rows, launches, reads, unsynced = [], [], [], []
     for i, fr in enumerate(seq.frames(prefetch=4)):
         if i >= args.frames:
             break
+        # Alternate frames skip the per-stage syncs: their totals are the pipelined frame time.
+        plain = args.no_profile or (not args.synced_only and i % 2 == 1)
+        fusion.profile = not plain
         counter.launches = counter.reads = 0
         counter.on = True
         info = fusion.process(fr)
         counter.on = False
         if i >= args.warmup:
-            rows.append(info)
+            (unsynced if plain else rows).append(info)
             launches.append(counter.launches)
             reads.append(counter.reads)
-    stages = ["preprocess", "rigid_icp", "warp_solve", "fusion", "graph", "total"]
+    stages = ["upload", "preprocess", "rigid_icp", "warp_solve", "fusion", "graph", "total"]
+    if not rows:
+        rows = unsynced
     med = {s: statistics.median([r[s] for r in rows if s in r]) for s in stages if any(s in r for r in rows)}
+    if unsynced and not args.no_profile:
+        med["total_unsynced"] = statistics.median([r["total"] for r in unsynced])
     last = rows[-1]
     # memory: the surfel model at capacity vs a TSDF over the live model's bounding box at 5 mm
     live = fusion.live_surfels()["position"]
@@ -131,7 +143,8 @@ def main(argv=None):
     print(f"{'stage':14s} {'median ms':>10s}")
     for s, v in med.items():
         print(f"{s:14s} {v:10.3f}")
-    print(f"frames/s {1e3 / med['total']:.1f}; surfels {last['surfels']}, nodes {last['nodes']}; "
+    head = med.get("total_unsynced", med["total"])
+    print(f"frames/s {1e3 / head:.1f} (from {'the unsynced' if 'total_unsynced' in med else 'the'} total); surfels {last['surfels']}, nodes {last['nodes']}; "
           f"kernel launches per frame {statistics.median(launches):.0f}, host reads per frame "
           f"{statistics.median(reads):.0f}")
     print(f"memory: surfel model at capacity {surfel_mb + node_mb:.1f} MB "

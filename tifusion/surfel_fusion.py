@@ -275,9 +275,12 @@ class SurfelFusion:
         sync = ti.sync if self.profile else (lambda: None)
         t0 = time.perf_counter()
         self.frame.upload(frame.depth, frame.color, frame.mask, frame_index=self.t)
+        sync()
+        tm["upload"] = time.perf_counter() - t0
+        t00 = time.perf_counter()
         preprocess(self.frame, self.config.preprocess)
         sync()
-        tm["preprocess"] = time.perf_counter() - t0
+        tm["preprocess"] = time.perf_counter() - t00
         fg = int(self.frame.n_foreground[None])
         need = self.config.pipeline.min_foreground_fraction * self.frame.height * self.frame.width
         if fg < max(need, 1.0):
@@ -285,7 +288,7 @@ class SurfelFusion:
                       f"(< {self.config.pipeline.min_foreground_fraction:g} of the image): no person in view")
             log.warning("skipped frame %s: %s", getattr(frame, "index", "?"), reason)
             self.skipped.append((getattr(frame, "index", None), reason))
-            out = {"preprocess": 1e3 * tm["preprocess"], "total": 1e3 * (time.perf_counter() - t0),
+            out = {"upload": 1e3 * tm["upload"], "preprocess": 1e3 * tm["preprocess"], "total": 1e3 * (time.perf_counter() - t0),
                    "frame": self.t, "skipped": reason, "surfels": self.surfels.live_count(),
                    "nodes": self.graph.node_count()}
             return out
