@@ -1,0 +1,844 @@
+"""First-frame body fit: β, θ and the root translation from one depth frame, from any pose.
+
+ALGORITHM.md §2 and issue 5 ("First frame (and every reinitialisation)"). The thesis took the
+first pose from a network on the RGB image; here it comes from the depth itself:
+
+1. Person points. With a mask, the frame's foreground (``solvers.preprocess`` already keeps
+   mask ∩ valid depth ∩ range); without one, ``solvers.person_segmentation`` (floor and wall
+   planes out, the nearest region in). Points are taken on a stride-``data_stride_px`` grid of
+   the person pixels and compacted in row order (a per-row count, a serial prefix over rows and
+   a per-row write: deterministic, no atomics).
+2. Hypotheses: every arm pose of ``arm_poses`` (upper arms ``ARM_POSE_DEG`` degrees from
+   vertical-down, out to the side: arms down / A-pose / T-pose / up) × every heading of
+   ``headings_deg`` (a turn about the vertical: facing the camera, ±90°, 180°). Each starts with
+   β = 0, its pelvis 8 cm behind the person points' centroid, upright in the camera frame.
+3. Per hypothesis, a rigid stage (``rigid_iterations``: only the root rotation and translation
+   are free, i.e. a 6-DoF ICP of the body to the points, re-associating every iteration), then
+   Levenberg–Marquardt over (θ, β, translation) for ``coarse_iterations``. The ``keep_best``
+   hypotheses with the lowest objective go on for ``fine_iterations``; the lowest objective at
+   the end is the result. The robust scale σ falls geometrically from ``sigma_start`` to
+   ``sigma_mid`` over the coarse stage and to ``sigma_end`` over the fine one (wide basins
+   first, precise fits last); every hypothesis runs the same schedule, so their objectives are
+   compared at the same σ.
+
+Objective, E(x) = Σ_rows c_r ρ(r_r) with x = (θ (3K), β (B), t (3)), U = 3K + B + 3 unknowns:
+
+* data → body, one row per person point p (P rows): the nearest posed body vertex v (exact, the
+  ``BodyKNN`` hash grid) and its normal n, r = nᵀ(p − v), Geman–McClure ρ(r) = σ² r²/(r² + σ²),
+  c = ``w_data_to_body`` / P.
+* body → data, one row per body sample vertex (a ~``body_sample_spacing`` voxel subsample of the
+  template, V rows): a vertex facing the camera (nᵀv < 0) is projected into the depth map; when
+  the pixel is a person pixel with a normal m and vertex q, r = mᵀ(v − q); otherwise the row
+  costs the saturated c σ² (a visible vertex with no data under it is as bad as an outlier, so
+  leaving the data is never free). c = ``w_body_to_data`` / V.
+* keypoints (2 rows per BODY_25 point with confidence ≥ ``keypoint_min_confidence``): the mapped
+  joint or vertex X (``body25_mapping``: the table of ``tifusion.body.keypoints``) projected,
+  r = s (π(X) − k) with s = z̄ / f (z̄ the points' mean depth), i.e. the image-plane error in
+  metres at the person's distance; ρ is Geman–McClure with ``keypoint_sigma``;
+  c = ``w_keypoints`` · confidence / 25.
+* pose prior (``solvers.body_prior``): per limited joint three rows, the excess of its limit-frame
+  coordinates over the table's range (0 inside), c = ``w_joint_limit``; per non-root joint three
+  rows θ_j (the small-rotation penalty), c = ``w_small_rotation``; plain squares.
+* shape prior: B rows β_b, c = ``w_shape``.
+
+Normals and associations are held fixed within a step (the usual point-to-plane linearisation);
+the Jacobians of v and X come from the LBS pass's analytic Jacobians (``solvers.lbs``). IRLS:
+the rows carry weights c ω(r), ω = (σ²/(r² + σ²))² (ψ'(r)/2r of Geman–McClure).
+
+Device side, per LM iteration (no host read): set the parameters, LBS forward + Jacobian, KNN
+build + query, one row kernel (residuals, weights, dense Jacobian rows (U, R) f32 and the energy,
+summed per lane then over lanes), the normal equations (one thread per upper-triangle entry of
+JᵀWJ and per entry of JᵀWr, each summing its rows in float64: per-thread sums, no atomics), the
+damped solve (A + λ diag(A)) δ = −g in ONE device thread (dense Cholesky in float64: U ≈ 106 for
+the built-in body, ~2·10⁵ flops, cheaper than a launch's worth of host round trips and keeps the
+loop free of reads; on a GPU the single thread costs a few ms at most, noted in the report), then
+the trial point's energy (forward + KNN + rows without Jacobian), and one serial accept/reject
+task (λ ÷ 3 on success, × 4 on failure). The host reads the state once per hypothesis stage.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import taichi as ti
+from scipy.spatial.transform import Rotation
+
+from tifusion.fields.frame import PIXEL_SURFEL
+
+from .body_prior import pose_prior_arrays
+from .knn import BodyKNN, KNNOutputs, KNNOptions
+from .lbs import lbs_forward, lbs_jacobian
+from .person_segmentation import PersonSegmenter, SegmentationOptions
+
+#: Arm poses of the hypotheses: upper-arm angle from vertical-down, degrees (out to the side).
+ARM_POSE_DEG = {"down": 10.0, "a": 45.0, "t": 90.0, "up": 160.0}
+
+_LANES = 256
+_MIN_Z = 0.05          # metres: body points nearer the camera plane are not projected
+
+
+@dataclasses.dataclass
+class BodyFitOptions:
+    """Options of the first-frame body fit. Lengths in metres, angles in degrees (hypotheses)."""
+
+    arm_poses: tuple = ("down", "a", "t", "up")
+    """Arm poses of the hypotheses (keys of ``ARM_POSE_DEG``)."""
+    headings_deg: tuple = (0.0, 90.0, -90.0, 180.0)
+    """Turns of the hypotheses about the vertical, degrees (0: facing the camera)."""
+    rigid_iterations: int = 5
+    """Iterations of the rigid (root rotation + translation) stage per hypothesis."""
+    coarse_iterations: int = 10
+    """LM iterations over all unknowns for every hypothesis."""
+    fine_iterations: int = 25
+    """LM iterations for the ``keep_best`` best hypotheses."""
+    keep_best: int = 2
+    """Hypotheses that go on to the fine stage."""
+    sigma_start: float = 0.10
+    """Geman–McClure scale at the first iteration, metres."""
+    sigma_mid: float = 0.04
+    """Scale at the end of the coarse stage, metres."""
+    sigma_end: float = 0.015
+    """Scale at the end of the fine stage, metres."""
+    w_data_to_body: float = 1.0
+    """Weight of the data → body term (a mean over the points), unitless."""
+    w_body_to_data: float = 1.0
+    """Weight of the body → data term (a mean over the body samples), unitless."""
+    w_keypoints: float = 1.0
+    """Weight of the keypoint term (a mean over the 25 points times confidence), unitless."""
+    keypoint_sigma: float = 0.03
+    """Geman–McClure scale of the keypoint rows, metres in the image plane at the person."""
+    keypoint_min_confidence: float = 0.05
+    """Keypoints below this confidence are not used."""
+    w_joint_limit: float = 1e-2
+    """Weight of the joint-limit rows, m² per rad² of excess."""
+    w_small_rotation: float = 2e-6
+    """Weight of the small-rotation rows, m² per rad²."""
+    w_shape: float = 2e-6
+    """Weight of the shape prior rows, m² per unit β²."""
+    lm_lambda: float = 1e-2
+    """Initial Levenberg–Marquardt damping (relative to diag(JᵀWJ))."""
+    data_stride_px: int = 1
+    """Person pixels are sampled every this many pixels per axis."""
+    max_points: int = 4000
+    """Person points used at most: the stride grows until they fit."""
+    body_sample_spacing: float = 0.03
+    """Voxel size of the body → data vertex subsample, metres."""
+    min_points: int = 50
+    """Fewer person points than this is an error (no person in the frame)."""
+    pelvis_behind: float = 0.08
+    """Hypotheses put the pelvis this far behind the points' centroid along the ray, metres."""
+
+    def validate(self) -> "BodyFitOptions":
+        if not self.arm_poses or any(a not in ARM_POSE_DEG for a in self.arm_poses):
+            raise ValueError(f"BodyFitOptions.arm_poses must be a non-empty list of {sorted(ARM_POSE_DEG)}, "
+                             f"not {self.arm_poses!r}")
+        if not self.headings_deg or not all(math.isfinite(float(h)) for h in self.headings_deg):
+            raise ValueError(f"BodyFitOptions.headings_deg must be finite degrees, not {self.headings_deg!r}")
+        for name, lo in (("rigid_iterations", 0), ("coarse_iterations", 0), ("fine_iterations", 0),
+                         ("keep_best", 1), ("data_stride_px", 1), ("max_points", 1), ("min_points", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < lo:
+                raise ValueError(f"BodyFitOptions.{name} must be an integer >= {lo}, not {v!r}")
+        for name in ("sigma_start", "sigma_mid", "sigma_end", "keypoint_sigma", "lm_lambda",
+                     "body_sample_spacing"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"BodyFitOptions.{name} must be finite and > 0, not {v!r}")
+        for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_joint_limit",
+                     "w_small_rotation", "w_shape", "keypoint_min_confidence", "pelvis_behind"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"BodyFitOptions.{name} must be finite and >= 0, not {v!r}")
+        return self
+
+    def hypotheses(self) -> list:
+        """[(arm pose, heading degrees), ...] in the order they run."""
+        return [(a, float(h)) for a in self.arm_poses for h in self.headings_deg]
+
+
+@dataclasses.dataclass
+class BodyFitResult:
+    """Result of ``BodyFitter.fit``: float64 numpy.
+
+    betas (B,), pose (3K,) axis-angle radians root first, trans (3,) metres — camera frame, so
+    ``SMPLModel.forward(betas, pose, trans)`` gives the fitted body in the depth camera's frame;
+    residual: the objective at the end (``sigma_end``); hypothesis: (arm pose, heading) chosen;
+    residuals: {(arm pose, heading): objective at the end of its last stage} (coarse ones at
+    ``sigma_mid``, the fine ones at ``sigma_end``); points: person points used.
+    """
+
+    betas: np.ndarray
+    pose: np.ndarray
+    trans: np.ndarray
+    residual: float
+    hypothesis: tuple
+    residuals: dict
+    points: int
+
+
+def body25_mapping(model) -> tuple:
+    """(joint (25,) i32, vertex (25,) i32): the body joint or template vertex of every BODY_25
+    point (−1 where none), the table of ``tifusion.body.keypoints`` (module docstring there)."""
+    from tifusion.body.keypoints import BODY25_JOINT_ROLES, face_vertices
+    from tifusion.synth.motions import roles_for
+
+    roles = roles_for(model)
+    joint = np.full(25, -1, np.int32)
+    vertex = np.full(25, -1, np.int32)
+    for b, (role, which) in BODY25_JOINT_ROLES.items():
+        if roles.has(role):
+            joint[b] = roles.index[role][which]
+    rest = model.forward(np.zeros(model.num_betas)).joints_rest
+    for b, vi in face_vertices(model.data.v_template, rest, roles).items():
+        vertex[b] = vi
+    return joint, vertex
+
+
+def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Indices of one point per occupied voxel (the one nearest the voxel centre), sorted."""
+    cell = np.floor(points / spacing).astype(np.int64)
+    centre = (cell + 0.5) * spacing
+    d = np.linalg.norm(points - centre, axis=1)
+    key = cell - cell.min(0)
+    dims = key.max(0) + 1
+    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    order = np.lexsort((d, flat))
+    first = np.ones(order.size, bool)
+    first[1:] = flat[order[1:]] != flat[order[:-1]]
+    return np.sort(order[first]).astype(np.int32)
+
+
+@ti.data_oriented
+class BodyFitter:
+    """Fits an ``SMPLModel`` to preprocessed frames of H × W pixels (see the module docstring).
+
+    Build after ``tifusion.init``; it owns the scratch fields of one problem size::
+
+        fitter = BodyFitter(model, height, width, BodyFitOptions())
+        result = fitter.fit(frame, keypoints=kp)      # frame: fields.frame.Frame, preprocessed
+    """
+
+    def __init__(self, model, height: int, width: int, options: BodyFitOptions | None = None,
+                 segmentation: SegmentationOptions | None = None, keypoint_map=None):
+        self.model = model
+        self.body = model.fields
+        self.options = (options or BodyFitOptions()).validate()
+        self.height, self.width = int(height), int(width)
+        k, b = model.num_joints, model.num_betas
+        self.K, self.B = k, b
+        self.U = 3 * k + b + 3
+        self.segmenter = PersonSegmenter(self.height, self.width, segmentation)
+
+        rest = model.forward(np.zeros(b))
+        prior = pose_prior_arrays(model.joint_names, rest.joints_rest, model.parents)
+        self.prior = prior
+        self.sample_index = _voxel_subsample(rest.vertices.astype(np.float64), self.options.body_sample_spacing)
+        self.P_cap = int(self.options.max_points)
+        self.V = int(self.sample_index.size)
+        self.n_kp_rows = 50
+        self.n_prior_rows = 3 * k + 3 * k + max(b, 1)
+        self.R = self.P_cap + self.V + self.n_kp_rows + self.n_prior_rows
+        U, R = self.U, self.R
+        if keypoint_map is None:
+            try:
+                keypoint_map = body25_mapping(model)
+            except ValueError:
+                keypoint_map = (np.full(25, -1, np.int32), np.full(25, -1, np.int32))
+        self.kp_joint_np = np.asarray(keypoint_map[0], np.int32)
+        self.kp_vertex_np = np.asarray(keypoint_map[1], np.int32)
+
+        # ---- static data -------------------------------------------------------------------
+        #: (V,) i32: template vertices of the body → data term.
+        self.sample = ti.field(ti.i32, shape=self.V)
+        self.sample.from_numpy(self.sample_index)
+        #: (K,) mat3 f32 limit frames (rows: flex, twist, side directions); (K,) vec3 f32 lo/hi
+        #: radians; (K,) i32 1 = limited.
+        self.lim_frame = ti.Matrix.field(3, 3, ti.f32, shape=k)
+        self.lim_lo = ti.Vector.field(3, ti.f32, shape=k)
+        self.lim_hi = ti.Vector.field(3, ti.f32, shape=k)
+        self.lim_on = ti.field(ti.i32, shape=k)
+        self.lim_frame.from_numpy(prior["frames"].astype(np.float32))
+        self.lim_lo.from_numpy(prior["lo"].astype(np.float32))
+        self.lim_hi.from_numpy(prior["hi"].astype(np.float32))
+        self.lim_on.from_numpy(prior["limited"].astype(np.int32))
+        #: (25,) i32: BODY_25 point → joint / template vertex (−1 none).
+        self.kp_joint = ti.field(ti.i32, shape=25)
+        self.kp_vertex = ti.field(ti.i32, shape=25)
+        self.kp_joint.from_numpy(self.kp_joint_np)
+        self.kp_vertex.from_numpy(self.kp_vertex_np)
+        #: (U(U+1)/2,) i32: upper-triangle pairs (a ≤ b) of the normal matrix.
+        pa, pb = np.triu_indices(U)
+        self.n_pairs = int(pa.size)
+        self.pair_a = ti.field(ti.i32, shape=self.n_pairs)
+        self.pair_b = ti.field(ti.i32, shape=self.n_pairs)
+        self.pair_a.from_numpy(pa.astype(np.int32))
+        self.pair_b.from_numpy(pb.astype(np.int32))
+
+        # ---- per-frame data ------------------------------------------------------------------
+        #: (H, W) u8: the person pixels used (mask or segmentation).
+        self.person = ti.field(ti.u8, shape=(self.height, self.width))
+        #: (P_cap,) vec3 f32 person points, camera frame, metres; 0-D i32 count.
+        self.points = ti.Vector.field(3, ti.f32, shape=self.P_cap)
+        self.n_points = ti.field(ti.i32, shape=())
+        #: (H,) i32 per-row point counts and offsets of the compaction.
+        self.row_count = ti.field(ti.i32, shape=self.height)
+        self.row_offset = ti.field(ti.i32, shape=self.height)
+        #: 0-D vec4 f32: (centroid xyz metres, count) of the points kept.
+        self.stats = ti.Vector.field(4, ti.f32, shape=())
+        self._lane_v = ti.Vector.field(4, ti.f64, shape=_LANES)
+        #: (25,) vec3 f32 observed keypoints (u, v pixels, confidence).
+        self.kp_obs = ti.Vector.field(3, ti.f32, shape=25)
+
+        self.knn = BodyKNN(point_capacity=model.num_vertices, options=KNNOptions())
+        self.knn_out = KNNOutputs(self.P_cap)
+
+        # ---- LM state and scratch ------------------------------------------------------------
+        #: (U,) f64: current and trial unknowns (θ radians, β, translation metres); (U,) i32 free.
+        self.x_cur = ti.field(ti.f64, shape=U)
+        self.x_trial = ti.field(ti.f64, shape=U)
+        self.active = ti.field(ti.i32, shape=U)
+        #: (R,) f32 residuals (metres or radians), row weights c·ω, row energies c·ρ.
+        self.res = ti.field(ti.f32, shape=R)
+        self.wgt = ti.field(ti.f32, shape=R)
+        self.row_e = ti.field(ti.f32, shape=R)
+        #: (U, R) f32: dense Jacobian rows, unknown-major (a thread of the normal equations reads
+        #: two contiguous unknown rows).
+        self.jac = ti.field(ti.f32, shape=(U, R))
+        #: (U, U) f64 normal matrix JᵀWJ, (U,) f64 gradient JᵀWr, (U, U) f64 Cholesky factor, step.
+        self.A = ti.field(ti.f64, shape=(U, U))
+        self.g = ti.field(ti.f64, shape=U)
+        self.L = ti.field(ti.f64, shape=(U, U))
+        self.delta = ti.field(ti.f64, shape=U)
+        #: 0-D f64: λ, E(x_cur), E(x_trial); i32: the solve succeeded, steps accepted.
+        self.lam = ti.field(ti.f64, shape=())
+        self.e_cur = ti.field(ti.f64, shape=())
+        self.e_trial = ti.field(ti.f64, shape=())
+        self.solve_ok = ti.field(ti.i32, shape=())
+        self.accepted = ti.field(ti.i32, shape=())
+        self._lane_e = ti.field(ti.f64, shape=_LANES)
+        #: (U + 2,) f64: x_cur, E, accepted steps — the one read per stage.
+        self.packed = ti.field(ti.f64, shape=U + 2)
+        # runtime scalars of the row kernel
+        #: 0-D vec4 f32: (σ data, σ keypoints, keypoint scale s, keypoints on).
+        self.scales = ti.Vector.field(4, ti.f32, shape=())
+
+    # =========================================================================== host side
+    def prepare(self, frame, use_mask=None, keypoints=None) -> int:
+        """Person pixels and points of a preprocessed ``frame``; keypoints (25, 3) or None.
+
+        ``use_mask``: True uses the frame's mask (its foreground), False segments, None reads
+        ``frame.has_mask``. Returns the number of points (one host read). Raises ValueError when
+        there are fewer than ``min_points`` (naming the frame) or the keypoints are malformed.
+        """
+        o = self.options
+        self._frame = frame
+        if (frame.height, frame.width) != (self.height, self.width):
+            raise ValueError(f"BodyFitter: frame is {frame.width}x{frame.height}, fitter {self.width}x{self.height}")
+        if use_mask is None:
+            use_mask = bool(frame.has_mask[None])
+        if use_mask:
+            self._kernel_copy_mask(frame)
+        else:
+            self.segmenter.segment(frame)
+            self._kernel_copy_segmentation()
+        kp = np.zeros((25, 3), np.float32)
+        self.has_keypoints = keypoints is not None
+        if keypoints is not None:
+            kp = np.asarray(keypoints, dtype=np.float64)
+            if kp.shape != (25, 3):
+                raise ValueError(f"keypoints: expected (25, 3) BODY_25 (u, v, confidence), got {kp.shape}")
+            if not np.all(np.isfinite(kp)):
+                raise ValueError("keypoints: holds NaN or infinite values")
+            kp = kp.astype(np.float32)
+        self.kp_obs.from_numpy(kp)
+        stride = int(o.data_stride_px)
+        while True:
+            self._kernel_collect(frame, stride)
+            st = self.stats.to_numpy()
+            n = int(self.n_points[None])
+            if n <= self.P_cap:
+                break
+            stride += 1
+        if n < o.min_points:
+            raise ValueError(f"frame: only {n} person points (need {o.min_points}): no person in the "
+                             "depth frame, or the mask / segmentation is empty")
+        if not np.all(np.isfinite(st[:3])):
+            raise ValueError("frame: the person points hold NaN or infinite values")
+        self.centroid = st[:3].astype(np.float64)
+        self.num_points = n
+        fx = float(frame.intrinsics[None][0])
+        self._kp_scale = float(self.centroid[2]) / fx
+        return n
+
+    def hypothesis_params(self, arm: str, heading_deg: float) -> np.ndarray:
+        """Initial x (U,) of one hypothesis (see the module docstring)."""
+        k, b = self.K, self.B
+        x = np.zeros(self.U)
+        pose = np.zeros((k, 3))
+        roles = self._roles()
+        rest = self.model.forward(np.zeros(b)).joints_rest.astype(np.float64)
+        target = math.radians(ARM_POSE_DEG[arm])
+        if roles is not None:
+            for side in ("left", "right"):
+                ua, fa = roles.joint(f"{side}_upper_arm"), roles.joint(f"{side}_forearm")
+                d = rest[fa] - rest[ua]
+                d /= np.linalg.norm(d)
+                rest_angle = math.acos(np.clip(-d[1], -1, 1))
+                side_axis = self.prior["frames"][ua][2]
+                pose[ua] = (target - rest_angle) * side_axis
+        R_cm = np.diag([1.0, -1.0, -1.0])
+        yaw = Rotation.from_euler("y", heading_deg, degrees=True).as_matrix()
+        pose[0] = Rotation.from_matrix(R_cm @ yaw).as_rotvec()
+        ray = self.centroid / max(np.linalg.norm(self.centroid), 1e-9)
+        pelvis = self.centroid + self.options.pelvis_behind * ray
+        x[: 3 * k] = pose.reshape(-1)
+        x[3 * k + b:] = pelvis - rest[0]
+        return x
+
+    def _roles(self):
+        from tifusion.synth.motions import roles_for
+
+        try:
+            return roles_for(self.model)
+        except ValueError:
+            return None
+
+    def _sigmas(self, start, end, n):
+        if n <= 0:
+            return []
+        if n == 1:
+            return [end]
+        return list(np.geomspace(start, end, n))
+
+    def run_stage(self, x0, iterations: int, sigmas, rigid: bool = False) -> tuple:
+        """Run LM from x0 (None: continue from x_cur); returns (x (U,), E, accepted steps) — one read."""
+        K, B = self.K, self.B
+        act = np.zeros(self.U, np.int32)
+        if rigid:
+            act[0:3] = 1
+            act[3 * K + B:] = 1
+        else:
+            act[:] = 1
+            locked = np.flatnonzero(self.prior["locked"])
+            for j in locked:
+                act[3 * j: 3 * j + 3] = 0
+        self.active.from_numpy(act)
+        if x0 is not None:
+            self.x_cur.from_numpy(np.asarray(x0, np.float64))
+        self._kernel_reset_lm(self.options.lm_lambda)
+        for it in range(iterations):
+            self.iterate(float(sigmas[it]))
+        if iterations == 0:
+            self.evaluate_current(float(sigmas[-1]) if len(sigmas) else self.options.sigma_end)
+        out = self.packed_state()
+        return out[: self.U].copy(), float(out[self.U]), int(out[self.U + 1])
+
+    def packed_state(self) -> np.ndarray:
+        self._kernel_pack()
+        return self.packed.to_numpy()
+
+    def _set_scales(self, sigma):
+        o = self.options
+        self.scales[None] = [sigma, o.keypoint_sigma, self._kp_scale, 1.0 if self.has_keypoints else 0.0]
+
+    def _eval(self, x_field, with_jac: bool, target: int):
+        self._kernel_set_params(self.body, x_field)
+        lbs_forward(self.body)
+        if with_jac:
+            lbs_jacobian(self.body)
+        self.knn.build(self.body.vertices, self.model.num_vertices)
+        self.knn.query(self.points, self.num_points, *self.knn_out.fields())
+        self._rows(with_jac, target)
+
+    def _rows(self, with_jac, target):
+        o = self.options
+        self._kernel_rows(self.body, self._frame, self.knn_out.indices, self.num_points,
+                          o.w_data_to_body / max(self.num_points, 1), o.w_body_to_data / self.V,
+                          o.w_keypoints / 25.0, o.keypoint_min_confidence, o.w_joint_limit,
+                          o.w_small_rotation, o.w_shape, int(with_jac), target)
+
+    def evaluate_current(self, sigma):
+        """E(x_cur) at σ into e_cur (rows and Jacobian at x_cur left in the scratch)."""
+        self._set_scales(sigma)
+        self._eval(self.x_cur, True, 0)
+
+    def iterate(self, sigma):
+        """One LM iteration at robust scale σ (metres); launches only."""
+        self._set_scales(sigma)
+        self._eval(self.x_cur, True, 0)
+        self._kernel_normal_equations()
+        self._kernel_solve()
+        self._eval(self.x_trial, False, 1)
+        self._kernel_accept()
+
+    def fit(self, frame, keypoints=None, use_mask=None) -> BodyFitResult:
+        """Fit the body to a preprocessed ``frame``; ``keypoints`` (25, 3) BODY_25 pixels or None."""
+        o = self.options
+        self._frame = frame
+        self.prepare(frame, use_mask=use_mask, keypoints=keypoints)
+        s_coarse = self._sigmas(o.sigma_start, o.sigma_mid, o.coarse_iterations)
+        s_fine = self._sigmas(o.sigma_mid, o.sigma_end, o.fine_iterations)
+        s_rigid = [o.sigma_start] * o.rigid_iterations
+        results = {}
+        states = {}
+        for hyp in o.hypotheses():
+            x0 = self.hypothesis_params(*hyp)
+            if o.rigid_iterations:
+                x0, _, _ = self.run_stage(x0, o.rigid_iterations, s_rigid, rigid=True)
+            x, e, _ = self.run_stage(x0, o.coarse_iterations, s_coarse or [o.sigma_mid])
+            results[hyp] = e
+            states[hyp] = x
+        best = sorted(results, key=lambda h: results[h])[: o.keep_best]
+        final = {}
+        for hyp in best:
+            x, e, _ = self.run_stage(states[hyp], o.fine_iterations, s_fine or [o.sigma_end])
+            results[hyp] = e
+            final[hyp] = (x, e)
+        chosen = min(final, key=lambda h: final[h][1])
+        x, e = final[chosen]
+        K, B = self.K, self.B
+        return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(),
+                             trans=x[3 * K + B:].copy(), residual=float(e), hypothesis=chosen,
+                             residuals=dict(results), points=self.num_points)
+
+    # ---- inspection (tests) ----------------------------------------------------------------
+    def rows_numpy(self) -> dict:
+        """Residuals, weights, energies (R,) and the Jacobian (R, U) of the last evaluation."""
+        return {"res": self.res.to_numpy(), "wgt": self.wgt.to_numpy(), "row_e": self.row_e.to_numpy(),
+                "jac": self.jac.to_numpy().T, "knn": self.knn_out.indices.to_numpy()[:, 0],
+                "P": self.num_points, "V": self.V, "P_cap": self.P_cap}
+
+    # =========================================================================== kernels
+    @ti.kernel
+    def _kernel_copy_mask(self, frame: ti.template()):
+        for i, j in self.person:
+            self.person[i, j] = frame.foreground[i, j]
+
+    @ti.kernel
+    def _kernel_copy_segmentation(self):
+        for i, j in self.person:
+            self.person[i, j] = self.segmenter.person[i, j]
+
+    @ti.kernel
+    def _kernel_collect(self, frame: ti.template(), stride: ti.i32):
+        H, W = self.height, self.width
+        for i in range(H):
+            c = 0
+            if i % stride == 0:
+                for j in range(W):
+                    if j % stride == 0 and self.person[i, j] != 0:
+                        c += 1
+            self.row_count[i] = c
+        for _ in range(1):
+            acc = 0
+            for i in range(H):
+                self.row_offset[i] = acc
+                acc += self.row_count[i]
+            self.n_points[None] = acc
+        for i in range(H):
+            if i % stride == 0:
+                o = self.row_offset[i]
+                for j in range(W):
+                    if j % stride == 0 and self.person[i, j] != 0:
+                        if o < self.P_cap:
+                            self.points[o] = frame.vertex[i, j]
+                        o += 1
+        for lane in range(_LANES):
+            acc = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=ti.f64)
+            n = ti.min(self.n_points[None], self.P_cap)
+            for s in range((n - lane + _LANES - 1) // _LANES):
+                p = self.points[lane + s * _LANES]
+                acc += ti.Vector([p[0], p[1], p[2], 1.0], dt=ti.f64)
+            self._lane_v[lane] = acc
+        for _ in range(1):
+            acc = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=ti.f64)
+            for lane in range(_LANES):
+                acc += self._lane_v[lane]
+            m = ti.max(acc[3], 1.0)
+            self.stats[None] = ti.Vector([acc[0] / m, acc[1] / m, acc[2] / m, acc[3]], dt=ti.f32)
+
+    @ti.kernel
+    def _kernel_set_params(self, body: ti.template(), x: ti.template()):
+        K = ti.static(self.K)
+        B = ti.static(self.B)
+        for j in range(K):
+            body.pose[j] = ti.Vector([x[3 * j], x[3 * j + 1], x[3 * j + 2]], dt=ti.f32)
+        for b in range(B):
+            body.betas[b] = ti.cast(x[3 * K + b], ti.f32)
+        for _ in range(1):
+            body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
+
+    @ti.func
+    def _func_gm(self, r, sigma):
+        """(energy σ²r²/(r²+σ²), IRLS weight (σ²/(r²+σ²))²) of Geman–McClure."""
+        s2 = sigma * sigma
+        d = r * r + s2
+        return s2 * r * r / d, (s2 / d) * (s2 / d)
+
+    @ti.kernel
+    def _kernel_rows(self, body: ti.template(), frame: ti.template(), nn: ti.template(), n_pts: ti.i32,
+                     c_d2b: ti.f32, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32, c_lim: ti.f32,
+                     c_small: ti.f32, c_shape: ti.f32, with_jac: ti.i32, target: ti.i32):
+        K = ti.static(self.K)
+        B = ti.static(self.B)
+        U = ti.static(self.U)
+        P = ti.static(self.P_cap)
+        V = ti.static(self.V)
+        base_kp = ti.static(self.P_cap + self.V)
+        base_lim = ti.static(self.P_cap + self.V + 50)
+        base_small = ti.static(self.P_cap + self.V + 50 + 3 * self.K)
+        base_shape = ti.static(self.P_cap + self.V + 50 + 6 * self.K)
+        sc = self.scales[None]
+        sigma = sc[0]
+        intr = frame.intrinsics[None]
+        fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+        for r in range(self.R):
+            res = 0.0
+            w = 0.0
+            e = 0.0
+            kind = 0          # 0 none, 1 vertex point-to-plane, 2 keypoint, 3 prior (own columns)
+            vi = -1
+            nrm = ti.Vector([0.0, 0.0, 0.0])
+            sign = 1.0
+            if r < P:
+                if r < n_pts:
+                    vi = nn[r][0]
+                    if vi >= 0:
+                        v = body.vertices[vi]
+                        nrm = body.normals[vi]
+                        res = nrm.dot(self.points[r] - v)
+                        ee, ww = self._func_gm(res, sigma)
+                        e = c_d2b * ee
+                        w = c_d2b * ww
+                        sign = -1.0
+                        kind = 1
+            elif r < P + V:
+                vi = self.sample[r - P]
+                v = body.vertices[vi]
+                nb = body.normals[vi]
+                if nb.dot(v) < 0.0 and v[2] > _MIN_Z:
+                    u = fx * v[0] / v[2] + cx
+                    vv = fy * v[1] / v[2] + cy
+                    pj = ti.cast(ti.round(u), ti.i32)
+                    pi = ti.cast(ti.round(vv), ti.i32)
+                    e = c_b2d * sigma * sigma
+                    if 0 <= pi < self.height and 0 <= pj < self.width:
+                        if self.person[pi, pj] != 0 and frame.valid[pi, pj] == PIXEL_SURFEL:
+                            q = frame.vertex[pi, pj]
+                            nrm = frame.normal[pi, pj]
+                            res = nrm.dot(v - q)
+                            ee, ww = self._func_gm(res, sigma)
+                            e = c_b2d * ee
+                            w = c_b2d * ww
+                            kind = 1
+            elif r < base_lim:
+                k = (r - base_kp) // 2
+                axis = (r - base_kp) % 2
+                obs = self.kp_obs[k]
+                if sc[3] > 0.5 and obs[2] >= kp_min_conf:
+                    jt = self.kp_joint[k]
+                    vt = self.kp_vertex[k]
+                    X = ti.Vector([0.0, 0.0, 1.0])
+                    ok = 0
+                    if jt >= 0:
+                        X = body.joints[jt]
+                        ok = 1
+                    elif vt >= 0:
+                        X = body.vertices[vt]
+                        ok = 1
+                    if ok == 1 and X[2] > _MIN_Z:
+                        f = fx
+                        c0 = cx
+                        if axis == 1:
+                            f = fy
+                            c0 = cy
+                        proj = f * X[axis] / X[2] + c0
+                        res = sc[2] * (proj - obs[axis])
+                        ee, ww = self._func_gm(res, sc[1])
+                        e = c_kp * obs[2] * ee
+                        w = c_kp * obs[2] * ww
+                        kind = 2
+                        # d res / d X = s (f / z e_axis − f x_axis / z² e_z)
+                        nrm = ti.Vector([0.0, 0.0, 0.0])
+                        nrm[axis] = sc[2] * f / X[2]
+                        nrm[2] = -sc[2] * f * X[axis] / (X[2] * X[2])
+                        vi = jt
+                        if jt < 0:
+                            vi = vt
+                            sign = 2.0       # marks a vertex keypoint (vertex Jacobians)
+            elif r < base_small:
+                j = (r - base_lim) // 3
+                a = (r - base_lim) % 3
+                if self.lim_on[j] != 0:
+                    Fm = self.lim_frame[j]
+                    th = body.pose[j]
+                    phi = Fm[a, 0] * th[0] + Fm[a, 1] * th[1] + Fm[a, 2] * th[2]
+                    ex = ti.max(phi - self.lim_hi[j][a], 0.0) + ti.min(phi - self.lim_lo[j][a], 0.0)
+                    res = ex
+                    w = c_lim
+                    e = c_lim * ex * ex
+                    kind = 3
+            elif r < base_shape:
+                j = (r - base_small) // 3
+                a = (r - base_small) % 3
+                if j > 0:
+                    res = body.pose[j][a]
+                    w = c_small
+                    e = c_small * res * res
+                    kind = 4
+            else:
+                bi = r - base_shape
+                if bi < B:
+                    res = body.betas[bi]
+                    w = c_shape
+                    e = c_shape * res * res
+                    kind = 5
+            self.res[r] = res
+            self.wgt[r] = w
+            self.row_e[r] = e
+            if with_jac != 0:
+                for q in range(U):
+                    val = 0.0
+                    if kind == 1:
+                        if q < 3 * K:
+                            val = sign * nrm.dot(body.jac_pose[q, vi])
+                        elif q < 3 * K + B:
+                            val = sign * nrm.dot(body.jac_betas[q - 3 * K, vi])
+                        else:
+                            val = sign * nrm[q - 3 * K - B]
+                    elif kind == 2:
+                        if sign > 1.5:
+                            if q < 3 * K:
+                                val = nrm.dot(body.jac_pose[q, vi])
+                            elif q < 3 * K + B:
+                                val = nrm.dot(body.jac_betas[q - 3 * K, vi])
+                            else:
+                                val = nrm[q - 3 * K - B]
+                        else:
+                            if q < 3 * K:
+                                val = nrm.dot(body.jac_joints_pose[q, vi])
+                            elif q < 3 * K + B:
+                                val = nrm.dot(body.jac_joints_betas[q - 3 * K, vi])
+                            else:
+                                val = nrm[q - 3 * K - B]
+                    elif kind == 3:
+                        j = (r - base_lim) // 3
+                        a = (r - base_lim) % 3
+                        if q // 3 == j and res != 0.0:
+                            val = self.lim_frame[j][a, q % 3]
+                    elif kind == 4:
+                        if q == r - base_small:
+                            val = 1.0
+                    elif kind == 5:
+                        if q == 3 * K + (r - base_shape):
+                            val = 1.0
+                    self.jac[q, r] = val
+        for lane in range(_LANES):
+            acc = ti.cast(0.0, ti.f64)
+            for s in range((self.R - lane + _LANES - 1) // _LANES):
+                acc += ti.cast(self.row_e[lane + s * _LANES], ti.f64)
+            self._lane_e[lane] = acc
+        for _ in range(1):
+            acc = ti.cast(0.0, ti.f64)
+            for lane in range(_LANES):
+                acc += self._lane_e[lane]
+            if target == 0:
+                self.e_cur[None] = acc
+            else:
+                self.e_trial[None] = acc
+
+    @ti.kernel
+    def _kernel_normal_equations(self):
+        for p in range(self.n_pairs):
+            a = self.pair_a[p]
+            b = self.pair_b[p]
+            acc = ti.cast(0.0, ti.f64)
+            if self.active[a] != 0 and self.active[b] != 0:
+                for r in range(self.R):
+                    acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
+            self.A[a, b] = acc
+            self.A[b, a] = acc
+        for a in range(self.U):
+            acc = ti.cast(0.0, ti.f64)
+            if self.active[a] != 0:
+                for r in range(self.R):
+                    acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
+            self.g[a] = acc
+
+    @ti.kernel
+    def _kernel_solve(self):
+        """Damped Cholesky solve of (A + λ diag(A)) δ = −g in one thread (see the module doc)."""
+        U = ti.static(self.U)
+        for _ in range(1):
+            lam = self.lam[None]
+            ok = 1
+            for a in range(U):
+                for b in range(U):
+                    m = self.A[a, b]
+                    if self.active[a] == 0 or self.active[b] == 0:
+                        m = 0.0
+                        if a == b:
+                            m = 1.0
+                    elif a == b:
+                        m = m + lam * m + 1e-12
+                    self.L[a, b] = m
+            for j in range(U):
+                if ok == 1:
+                    s = self.L[j, j]
+                    for k in range(j):
+                        s -= self.L[j, k] * self.L[j, k]
+                    if s <= 1e-30:
+                        ok = 0
+                    else:
+                        d = ti.sqrt(s)
+                        self.L[j, j] = d
+                        for i in range(j + 1, U):
+                            t = self.L[i, j]
+                            for k in range(j):
+                                t -= self.L[i, k] * self.L[j, k]
+                            self.L[i, j] = t / d
+            if ok == 1:
+                for i in range(U):       # forward: L y = −g
+                    t = -self.g[i]
+                    if self.active[i] == 0:
+                        t = 0.0
+                    for k in range(i):
+                        t -= self.L[i, k] * self.delta[k]
+                    self.delta[i] = t / self.L[i, i]
+                for ii in range(U):      # backward: Lᵀ δ = y
+                    i = U - 1 - ii
+                    t = self.delta[i]
+                    for k in range(i + 1, U):
+                        t -= self.L[k, i] * self.delta[k]
+                    self.delta[i] = t / self.L[i, i]
+            for i in range(U):
+                step = ti.cast(0.0, ti.f64)
+                if ok == 1 and self.active[i] != 0:
+                    step = self.delta[i]
+                self.x_trial[i] = self.x_cur[i] + step
+            self.solve_ok[None] = ok
+
+    @ti.kernel
+    def _kernel_accept(self):
+        for _ in range(1):
+            if self.solve_ok[None] == 1 and self.e_trial[None] < self.e_cur[None]:
+                for i in range(self.U):
+                    self.x_cur[i] = self.x_trial[i]
+                self.e_cur[None] = self.e_trial[None]
+                self.lam[None] = ti.max(self.lam[None] / 3.0, 1e-9)
+                self.accepted[None] += 1
+            else:
+                self.lam[None] = ti.min(self.lam[None] * 4.0, 1e9)
+
+    @ti.kernel
+    def _kernel_reset_lm(self, lam: ti.f64):
+        self.lam[None] = lam
+        self.accepted[None] = 0
+        self.e_cur[None] = 1e30
+
+    @ti.kernel
+    def _kernel_pack(self):
+        for i in range(self.U):
+            self.packed[i] = self.x_cur[i]
+        self.packed[self.U] = self.e_cur[None]
+        self.packed[self.U + 1] = ti.cast(self.accepted[None], ti.f64)
