@@ -103,9 +103,9 @@ class BodyFitOptions:
     """Weight of the data → body term (a mean over the points), unitless."""
     w_body_to_data: float = 1.0
     """Weight of the body → data term (a mean over the body samples), unitless."""
-    w_keypoints: float = 1.0
+    w_keypoints: float = 2.0
     """Weight of the keypoint term (a mean over the 25 points times confidence), unitless."""
-    keypoint_sigma: float = 0.03
+    keypoint_sigma: float = 0.08
     """Geman–McClure scale of the keypoint rows, metres in the image plane at the person."""
     keypoint_min_confidence: float = 0.05
     """Keypoints below this confidence are not used."""

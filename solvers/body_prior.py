@@ -49,6 +49,9 @@ _SPINE = _r((-25, 45), (-25, 25), (-20, 20))
 _NECK = _r((-40, 50), (-60, 60), (-35, 35))
 _CLAVICLE = _r((-20, 20), (-20, 20), (-15, 30))
 _ELBOW = _r((-5, 150), (-90, 90), (-15, 15))
+#: The built-in body's rest elbow is already bent ~55° forward (its hand sits 16 cm in front of
+#: the elbow): a straight arm is a flex of about −55° from that rest.
+_ELBOW_BUILTIN = _r((-75, 140), (-90, 90), (-20, 20))
 _WRIST = _r((-70, 70), (-60, 60), (-35, 35))
 _FINGERS = _r((-10, 10), (-10, 10), (-10, 10))
 
@@ -69,7 +72,7 @@ LIMITS_BUILTIN = {
     "Neck": _NECK, "Neck1": _LOCKED, "Head": _NECK,
     "LeftShoulder": _CLAVICLE, "RightShoulder": _CLAVICLE,
     "LeftArm": _SHOULDER_A, "RightArm": _SHOULDER_A,
-    "LeftForeArm": _ELBOW, "RightForeArm": _ELBOW,
+    "LeftForeArm": _ELBOW_BUILTIN, "RightForeArm": _ELBOW_BUILTIN,
     "LeftHand": _WRIST, "RightHand": _WRIST,
     "LeftFingerBase": _FINGERS, "RightFingerBase": _FINGERS,
     "LeftHandFinger1": _FINGERS, "RightHandFinger1": _FINGERS,

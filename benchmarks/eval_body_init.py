@@ -1,0 +1,135 @@
+"""Evaluation of the first-frame body fit (issue 5, "Initialisation"): 20 synthetic first frames.
+
+Each frame is the last of a short synthetic sequence (``tifusion.synth``: a procedural motion
+sampled at the time that shows the pose, Kinect noise, floor and wall, a loose garment and a held
+object unless the case turns them off). The fit (``tifusion.solvers.body_fit``) runs on the
+preprocessed frame with its mask, without and with the BODY_25 keypoints written with it; the
+metric is the mean joint error over the model's joints against ``gt.npz``, metres.
+
+    python benchmarks/eval_body_init.py [--size 320x240] [--out benchmarks/results/body_init_eval.md]
+
+Targets (issue 5): ≤ 5 cm in at least 18 of 20 without keypoints, ≤ 3 cm with keypoints.
+"""
+
+import argparse
+import dataclasses
+import datetime
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: (name, motion, time in seconds, extra SynthOptions)
+CASES = [
+    ("rest", "rest", 0.0, {}),
+    ("bind A-pose", "bind", 0.0, {"seed": 1}),
+    ("wave, arm up", "wave", 2.0, {"seed": 2}),
+    ("wave, raising", "wave", 0.7, {"seed": 3, "clothes": False}),
+    ("arms up", "arms", 1.75, {"seed": 4}),
+    ("arms rising", "arms", 0.9, {"seed": 5}),
+    ("arms crossed", "arms", 4.25, {"seed": 6}),
+    ("arms crossed 2", "arms", 4.25, {"seed": 7, "object_shape": "cylinder"}),
+    ("arms lowering", "arms", 5.5, {"seed": 8}),
+    ("squat bottom", "squat", 1.5, {"seed": 9}),
+    ("squat half", "squat", 0.75, {"seed": 10}),
+    ("squat bottom 2", "squat", 1.5, {"seed": 11, "object_shape": "cylinder"}),
+    ("turned 63°", "turn", 1.0, {"seed": 12}),
+    ("turned 90°", "turn", 1.25, {"seed": 13}),
+    ("turned 117°", "turn", 1.5, {"seed": 14}),
+    ("turned 180°", "turn", 2.5, {"seed": 15}),
+    ("turned 180° 2", "turn", 2.5, {"seed": 16, "clothes": False}),
+    ("walk, left knee up", "walk-in-place", 0.35, {"seed": 17}),
+    ("walk, right knee up", "walk-in-place", 1.05, {"seed": 18}),
+    ("rest, no object", "rest", 0.0, {"seed": 19, "object": False}),
+]
+
+TARGET_NO_KP = 0.05
+TARGET_KP = 0.03
+
+
+def make_frame(root: Path, model, case, width, height):
+    from tifusion.io import open_sequence
+    from tifusion.synth.scene import SynthOptions, generate
+
+    name, motion, t, extra = case
+    if t <= 0:
+        opt = SynthOptions(frames=1, motion=motion)
+    else:
+        opt = SynthOptions(frames=2, fps=1.0 / t, motion=motion)
+    opt = dataclasses.replace(opt, width=width, height=height, **extra)
+    path = root / name.replace(" ", "_").replace(",", "").replace("°", "deg")
+    generate(path, opt, model=model, progress=False, overwrite=True)
+    seq = open_sequence(path)
+    idx = len(seq) - 1
+    return seq, seq[idx], seq.gt()["joints"][idx]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="320x240", help="frame size WxH (default 320x240)")
+    ap.add_argument("--out", default=None, help="write the markdown table here")
+    ap.add_argument("--cases", type=int, default=len(CASES), help="run the first N cases only")
+    args = ap.parse_args(argv)
+    w, h = (int(v) for v in args.size.lower().split("x"))
+
+    import tifusion
+    from tifusion import SMPLModel
+    from tifusion.fields.frame import Frame
+    from tifusion.solvers.body_fit import BodyFitOptions, BodyFitter
+    from tifusion.solvers.preprocess import PreprocessOptions, preprocess
+
+    arch = tifusion.init(arch="cpu")
+    model = SMPLModel.builtin()
+    pre = PreprocessOptions(border_px=max(2, w // 64), bilateral_radius=2 if w <= 320 else 5,
+                            foreground_far=4.5)
+    opts = BodyFitOptions()
+    fitter = BodyFitter(model, h, w, opts)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for case in CASES[: args.cases]:
+            seq, fr, joints = make_frame(Path(tmp), model, case, w, h)
+            f = Frame(h, w, seq.intrinsics)
+            f.upload(fr.depth, mask_np=fr.mask)
+            preprocess(f, pre)
+            row = [case[0]]
+            for kp in (None, fr.keypoints):
+                t0 = time.perf_counter()
+                res = fitter.fit(f, keypoints=kp)
+                dt = time.perf_counter() - t0
+                out = model.forward(res.betas, res.pose, res.trans)
+                err = np.linalg.norm(out.joints - joints, axis=1)
+                row += [float(err.mean()), float(err.max()), res.hypothesis, dt]
+            rows.append(row)
+            print(f"{row[0]:22s} no kp {100 * row[1]:5.1f} cm (max {100 * row[2]:5.1f}) {row[3]}  "
+                  f"kp {100 * row[5]:5.1f} cm (max {100 * row[6]:5.1f}) {row[7]}  "
+                  f"{row[4]:.1f}+{row[8]:.1f} s", flush=True)
+    n_ok = sum(r[1] <= TARGET_NO_KP for r in rows)
+    n_kp = sum(r[5] <= TARGET_KP for r in rows)
+    lines = ["| frame | mean joint error, no keypoints (cm) | max (cm) | hypothesis | "
+             "with keypoints (cm) | max (cm) | hypothesis | fit time s (no kp / kp) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r[0]} | {100 * r[1]:.1f} | {100 * r[2]:.1f} | {r[3][0]}, {r[3][1]:+.0f}° | "
+                     f"{100 * r[5]:.1f} | {100 * r[6]:.1f} | {r[7][0]}, {r[7][1]:+.0f}° | {r[4]:.1f} / {r[8]:.1f} |")
+    summary = (f"Without keypoints: {n_ok} of {len(rows)} at ≤ {100 * TARGET_NO_KP:.0f} cm "
+               f"(mean {100 * np.mean([r[1] for r in rows]):.1f} cm). With keypoints: {n_kp} of "
+               f"{len(rows)} at ≤ {100 * TARGET_KP:.0f} cm (mean {100 * np.mean([r[5] for r in rows]):.1f} cm).")
+    text = "\n".join(lines) + "\n\n" + summary + "\n"
+    print(text)
+    if args.out:
+        cmd = "python benchmarks/eval_body_init.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        doc = (f"# First-frame body fit: evaluation (issue 5, Initialisation)\n\n"
+               f"Date: {datetime.date.today().isoformat()}. Command: `{cmd}`. Backend: Taichi {arch} "
+               f"(2-core CPU). Frames {w}x{h}, Kinect noise, floor and wall, garment and held object "
+               f"unless the case says otherwise; the frame's mask is used; default BodyFitOptions "
+               f"({len(opts.hypotheses())} hypotheses). Error: mean (and max) over the built-in body's "
+               f"{model.num_joints} joints against gt.npz.\n\n" + text)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(doc)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

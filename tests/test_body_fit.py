@@ -1,0 +1,228 @@
+"""First-frame body fit: options, segmentation, Jacobians of every term against float64 finite
+differences, and the fit on small synthetic first frames against ground truth joints."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from body_reference import np_lbs
+from conftest import TOL_F32
+from tifusion import SMPLModel
+from tifusion.fields.frame import Frame
+from tifusion.io import open_sequence
+from tifusion.solvers.body_fit import BodyFitOptions, BodyFitter
+from tifusion.solvers.body_prior import np_limit_residual, pose_prior_arrays
+from tifusion.solvers.preprocess import PreprocessOptions, preprocess
+from tifusion.synth.scene import SynthOptions, generate
+
+W, H = 160, 120
+TOL_JAC = 3e-4          # float32 Jacobian rows vs float64 central differences, per unit of x
+TOL_RES = 2e-5          # float32 residuals vs the float64 twin, metres / radians
+FD_STEP = 1e-6
+JOINT_ERR_NO_KP = 0.05  # metres, mean over the model's joints (the issue's bound)
+JOINT_ERR_KP = 0.04     # metres, with keypoints, at this small size (the 3 cm target is the eval's)
+SEG_IOU = 0.85
+
+PRE = PreprocessOptions(border_px=4, bilateral_radius=2, foreground_far=4.5)
+FAST = BodyFitOptions(arm_poses=("down", "a", "up"), headings_deg=(0.0, 180.0), rigid_iterations=3,
+                      coarse_iterations=6, fine_iterations=14, keep_best=1)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SMPLModel.builtin()
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory, model):
+    """Three first frames: standing (rest), arms overhead (the arms motion at 2 s), turned 180°."""
+    root = tmp_path_factory.mktemp("bodyfit")
+    specs = {"rest": (SynthOptions(frames=1, motion="rest", seed=3), 0),
+             "arms_up": (SynthOptions(frames=3, fps=1.0, motion="arms", seed=4), 2),
+             "turned": (SynthOptions(frames=2, fps=0.4, motion="turn", seed=5), 1)}
+    out = {}
+    for name, (opt, idx) in specs.items():
+        opt = dataclasses.replace(opt, width=W, height=H)
+        generate(root / name, opt, model=model, progress=False)
+        seq = open_sequence(root / name)
+        out[name] = (seq, seq[idx], seq.gt()["joints"][idx])
+    return out
+
+
+@pytest.fixture(scope="module")
+def fitter(model):
+    return BodyFitter(model, H, W, FAST)
+
+
+def _frame(seq, fr, with_mask):
+    f = Frame(H, W, seq.intrinsics)
+    f.upload(fr.depth, mask_np=fr.mask if with_mask else None)
+    preprocess(f, PRE)
+    return f
+
+
+def _joint_error(model, res, joints):
+    out = model.forward(res.betas, res.pose, res.trans)
+    return float(np.linalg.norm(out.joints - joints, axis=1).mean())
+
+
+def test_options_are_validated():
+    for bad in (dict(arm_poses=("sideways",)), dict(sigma_end=0.0), dict(keep_best=0),
+                dict(w_shape=-1.0), dict(headings_deg=(float("nan"),))):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            BodyFitOptions(**bad).validate()
+
+
+def test_prior_tables_cover_both_skeletons(model):
+    from tifusion.body.io import SMPL_JOINT_NAMES
+    from tifusion.solvers.body_prior import LIMITS_SMPL, limit_table_for
+
+    assert limit_table_for(model.joint_names)[0] == "builtin"
+    assert limit_table_for(SMPL_JOINT_NAMES)[0] == "smpl" and set(LIMITS_SMPL) == set(SMPL_JOINT_NAMES)
+    rest = model.forward().joints_rest
+    pr = pose_prior_arrays(model.joint_names, rest, model.parents)
+    # the frames are orthonormal; raising the left arm sideways is positive "side"
+    assert np.abs(np.einsum("kab,kcb->kac", pr["frames"], pr["frames"]) - np.eye(3)).max() <= TOL_F32
+    names = model.joint_names
+    for side in ("Left", "Right"):
+        ua = names.index(f"{side}Arm")
+        fa = names.index(f"{side}ForeArm")
+        bone = rest[fa] - rest[ua]
+        side_axis = pr["frames"][ua][2]
+        raised = np.cross(side_axis, bone)      # a small positive turn about the axis moves the bone so
+        assert raised[1] > 0                    # the elbow goes up, on both sides
+    knee = names.index("LeftLeg")
+    th = np.zeros((model.num_joints, 3))
+    th[knee] = -0.5 * pr["frames"][knee][0]     # flex −0.5 rad: a normal knee bend, inside the range
+    assert np.abs(np_limit_residual(th, pr["frames"], pr["lo"], pr["hi"], pr["limited"])).max() == 0.0
+    th[knee] = 0.5 * pr["frames"][knee][0]      # the knee bending forward: outside
+    assert np_limit_residual(th, pr["frames"], pr["lo"], pr["hi"], pr["limited"])[knee, 0] > 0.4
+
+
+def test_segmentation_without_mask(scenes, fitter):
+    for name in ("rest", "arms_up"):
+        seq, fr, _ = scenes[name]
+        f = _frame(seq, fr, with_mask=False)
+        fitter.segmenter.segment(f)
+        d = fitter.segmenter.to_numpy()
+        person = d["person"].astype(bool)
+        truth = fr.mask & (f.to_numpy()["valid"] > 0)
+        iou = (person & truth).sum() / (person | truth).sum()
+        assert d["planes_removed"] == 2, name        # floor and wall
+        assert iou >= SEG_IOU, (name, iou)
+        assert not (person & d["plane"].astype(bool)).any()
+
+
+def test_no_person_is_an_error(scenes, fitter):
+    seq, fr, _ = scenes["rest"]
+    f = Frame(H, W, seq.intrinsics)
+    f.upload(np.zeros((H, W), np.float32))
+    preprocess(f, PRE)
+    with pytest.raises(ValueError, match="person points"):
+        fitter.prepare(f, use_mask=False)
+    good = _frame(seq, fr, with_mask=True)
+    kp = np.full((25, 3), np.nan)
+    with pytest.raises(ValueError, match="keypoints"):
+        fitter.prepare(good, keypoints=kp)
+
+
+def test_jacobians_against_finite_differences(scenes, fitter, model):
+    seq, fr, _ = scenes["rest"]
+    f = _frame(seq, fr, with_mask=True)
+    fitter.prepare(f, use_mask=True, keypoints=fr.keypoints)
+    K, B = model.num_joints, model.num_betas
+    rng = np.random.default_rng(7)
+    x = fitter.hypothesis_params("a", 10.0)
+    x[3: 3 * K] += rng.normal(0, 0.25, 3 * K - 3)          # a bent pose, some joints past limits
+    x[3 * K: 3 * K + B] = rng.normal(0, 0.5, B)
+    fitter.x_cur.from_numpy(x)
+    sigma = 0.05
+    fitter.evaluate_current(sigma)
+    rows = fitter.rows_numpy()
+    P, V, Pc = rows["P"], rows["V"], rows["P_cap"]
+    intr = f.intrinsics.to_numpy()
+    fr_np = f.to_numpy()
+    out32 = model.forward(x[3 * K: 3 * K + B], x[: 3 * K], x[3 * K + B:])
+    prior = fitter.prior
+    sample = fitter.sample_index
+    kp_scale = fitter._kp_scale
+    kp = fr.keypoints
+
+    # frozen associations: data → body vertex and normal; body → data pixel and its plane
+    d2b = np.arange(min(P, 40))
+    nn = rows["knn"][d2b]
+    pts = fitter.points.to_numpy()[d2b].astype(np.float64)
+    n_d2b = out32.normals[nn].astype(np.float64)
+    b2d = np.flatnonzero(rows["wgt"][Pc: Pc + V] > 0)[:40]
+    vb = out32.vertices[sample[b2d]].astype(np.float64)
+    u = np.rint(intr[0] * vb[:, 0] / vb[:, 2] + intr[2]).astype(int)
+    v = np.rint(intr[1] * vb[:, 1] / vb[:, 2] + intr[3]).astype(int)
+    q = fr_np["vertex"][v, u].astype(np.float64)
+    m = fr_np["normal"][v, u].astype(np.float64)
+    kp_rows = np.flatnonzero(rows["wgt"][Pc + V: Pc + V + 50] > 0)
+    assert b2d.size >= 20 and kp_rows.size >= 20 and d2b.size >= 20
+
+    def twin(xx):
+        o = np_lbs(model.data, xx[3 * K: 3 * K + B], xx[: 3 * K], xx[3 * K + B:])
+        r1 = np.einsum("nc,nc->n", n_d2b, pts - o["vertices"][nn])
+        r2 = np.einsum("nc,nc->n", m, o["vertices"][sample[b2d]] - q)
+        r3 = []
+        for rr in kp_rows:
+            k, axis = divmod(int(rr), 2)
+            X = o["joints"][fitter.kp_joint_np[k]] if fitter.kp_joint_np[k] >= 0 else \
+                o["vertices"][fitter.kp_vertex_np[k]]
+            f_, c_ = (intr[0], intr[2]) if axis == 0 else (intr[1], intr[3])
+            r3.append(kp_scale * (f_ * X[axis] / X[2] + c_ - kp[k, axis]))
+        r4 = np_limit_residual(xx[: 3 * K], prior["frames"], prior["lo"], prior["hi"],
+                               prior["limited"]).reshape(-1)
+        r5 = xx[3: 3 * K]
+        r6 = xx[3 * K: 3 * K + B]
+        return np.concatenate([r1, r2, np.array(r3), r4, r5, r6])
+
+    base_lim = Pc + V + 50
+    idx = np.concatenate([d2b, Pc + b2d, Pc + V + kp_rows, base_lim + np.arange(3 * K),
+                          base_lim + 3 * K + np.arange(3, 3 * K), base_lim + 6 * K + np.arange(B)])
+    r64 = twin(x)
+    assert np.abs(rows["res"][idx] - r64).max() <= TOL_RES
+    assert np.abs(r64[len(d2b) + len(b2d) + len(kp_rows):][: 3 * K]).max() > 0   # some limits active
+    # columns: the root, a leg, an arm, the head, every β, the translation
+    names = model.joint_names
+    cols = [0, 1, 2] + [3 * names.index(n) + c for n in ("LeftUpLeg", "RightForeArm", "Head")
+                        for c in range(3)] + list(range(3 * K, 3 * K + B + 3))
+    J = rows["jac"][idx][:, cols]
+    for ci, c in enumerate(cols):
+        xp, xm = x.copy(), x.copy()
+        xp[c] += FD_STEP
+        xm[c] -= FD_STEP
+        fd = (twin(xp) - twin(xm)) / (2 * FD_STEP)
+        # rows whose limit switches on/off within the step are not differentiable there
+        assert np.abs(J[:, ci] - fd).max() <= TOL_JAC * max(1.0, np.abs(fd).max()), c
+
+
+def test_lm_lowers_the_objective(scenes, fitter):
+    seq, fr, _ = scenes["rest"]
+    f = _frame(seq, fr, with_mask=True)
+    fitter.prepare(f, use_mask=True)
+    x0 = fitter.hypothesis_params("a", 0.0)
+    _, e_rigid0, _ = fitter.run_stage(x0, 0, [0.05])
+    _, e_rigid, acc = fitter.run_stage(x0, 3, [0.05] * 3, rigid=True)
+    assert acc >= 1 and e_rigid < e_rigid0
+
+
+@pytest.mark.parametrize("name", ["rest", "arms_up", "turned"])
+def test_fit_without_keypoints(scenes, fitter, model, name):
+    seq, fr, joints = scenes[name]
+    f = _frame(seq, fr, with_mask=(name != "rest"))      # the rest frame goes through segmentation
+    res = fitter.fit(f)
+    err = _joint_error(model, res, joints)
+    assert err <= JOINT_ERR_NO_KP, (name, err, res.hypothesis)
+    assert res.residuals[res.hypothesis] == res.residual
+
+
+def test_fit_with_keypoints(scenes, fitter, model):
+    seq, fr, joints = scenes["arms_up"]
+    f = _frame(seq, fr, with_mask=True)
+    res = fitter.fit(f, keypoints=fr.keypoints)
+    err = _joint_error(model, res, joints)
+    assert err <= JOINT_ERR_KP, err
