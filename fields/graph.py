@@ -93,6 +93,9 @@ class DeformationGraph:
         self.dropped = ti.field(ti.i32, shape=())        # node appends refused (capacity)
         self.node_radius = ti.field(ti.f32, shape=())    # r_node, metres
         self.node_radius[None] = float(node_radius)
+        #: float, metres: host copy of ``node_radius`` (set with it here and in ``from_numpy``),
+        #: so host code that needs r_node does not read the device.
+        self.node_radius_host = float(node_radius)
 
         # ---- sampler scratch: sparse voxel grid --------------------------------------------
         nv, b = self.voxel_cells_per_axis, self.voxel_block_size
@@ -198,3 +201,4 @@ class DeformationGraph:
             if not r > 0.0:
                 raise ValueError(f"DeformationGraph.from_numpy: node_radius must be > 0, not {r}")
             self.node_radius[None] = r
+            self.node_radius_host = r

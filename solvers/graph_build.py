@@ -323,7 +323,7 @@ class GraphBuilder:
         #: (len(STAT_NAMES),) i32: counters of the last sampling call.
         self._stats = ti.field(ti.i32, shape=len(STAT_NAMES))
         #: () ivec8 i32: (first new node, node count after, index stale, nodes refused by the
-        #: capacity, cells dropped, sources out of the voxel domain, 0, 0): one host read a call.
+        #: capacity, cells dropped, sources out of the voxel domain, graph.dropped, 0): one host read a call.
         self._result = ti.Vector.field(8, ti.i32, shape=())
         self._identity = IdentityNodeInit()
 
@@ -344,7 +344,7 @@ class GraphBuilder:
         read); returns the node count it holds."""
         n = self.graph.node_count() if count is None else int(count)
         c = self.options.index_cell_factor
-        cell = None if c is None else float(c) * float(self.graph.node_radius[None])
+        cell = None if c is None else float(c) * float(self.graph.node_radius_host)
         self.knn.build(self.graph.ref_pos, n, cell)
         return n
 
@@ -358,7 +358,10 @@ class GraphBuilder:
         opt = self.options.validate()
         self._kernel_sample(start, count, float(opt.voxel_factor), float(opt.spacing_factor),
                             float(opt.coverage_factor), int(opt.source_on_body), node_init or self._identity)
-        first, after, stale, refused, cells_dropped, outside, _, _ = (int(x) for x in self._result.to_numpy())
+        first, after, stale, refused, cells_dropped, outside, dropped_total, _ = (
+            int(x) for x in self._result.to_numpy())
+        #: (node count, graph.dropped) after the last sampling call (from its one read).
+        self.last_counts = (after, dropped_total)
         if stale:
             raise RuntimeError("GraphBuilder.sample_nodes: the node index does not match the graph's node "
                                "count (the graph changed outside the builder): call build_index() first")
@@ -557,6 +560,7 @@ class GraphBuilder:
         self._result[None][3] = self._stats[_ST_ACCEPTED] - self._stats[_ST_APPENDED]
         self._result[None][4] = self._stats[_ST_CELLS_DROPPED]
         self._result[None][5] = self._stats[_ST_OUT_OF_DOMAIN]
+        self._result[None][6] = g.dropped[None]
 
     @ti.func
     def _func_decide_cell(self, cell):

@@ -583,9 +583,10 @@ class WarpSolver:
     @ti.kernel
     def _kernel_linearize(self, frame: ti.template(), it: ti.i32, assemble: ti.i32, lam_data: ti.f32,
                           lam_reg: ti.f32, sigma: ti.f32, max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32,
-                          only_fg: ti.i32, mu_rot: ti.f32):
+                          only_fg: ti.i32, mu_rot: ti.f32, zero_blocks: ti.i32):
         """Energies (and, with ``assemble``, JᵀWJ and −JᵀWr) at the current transforms; ``it`` is
-        the history slot (0 starts a solve)."""
+        the history slot (0 starts a solve). ``zero_blocks``: first zero the matrix's stored
+        blocks, keeping its pattern (the matrix's ``zero_values`` folded into this launch)."""
         G = self.graph
         if it == 0:
             self.iterations[None] = 0
@@ -593,9 +594,12 @@ class WarpSolver:
             self._lambdas[0] = ti.cast(lam_data, ti.f64)
             self._lambdas[1] = ti.cast(lam_reg, ti.f64)
         self.matrix.n_rows[None] = ti.min(G.count[None], self.matrix.capacity_rows)
+        if zero_blocks != 0:
+            self.matrix.dropped[None] = 0
         self.energy_data[None] = 0.0
         self.energy_reg[None] = 0.0
         self.pairs[None] = 0
+        self.matrix.zero_values_func(zero_blocks)
         for k in range(G.capacity):
             self.rhs[k] = ti.Vector([0.0] * 6)
         self._func_data_term(frame, assemble, lam_data, sigma, max_dist * max_dist, min_dot, c_min, only_fg)
@@ -627,10 +631,10 @@ class WarpSolver:
     @ti.kernel
     def _kernel_step_end(self):
         """The PCG solution into ``twist``, then q̂_k ← normalise(dq_from_twist(ξ_k) q̂_k)."""
-        for i in range(self.pcg.n[None]):
-            self.twist[i] = ti.cast(self.pcg.x[i], ti.f32)
         G = self.graph
         for k in range(G.capacity):
+            if k < self.pcg.n[None]:
+                self.twist[k] = ti.cast(self.pcg.x[k], ti.f32)
             if k < G.count[None]:
                 G.dq[k] = ti_dq_normalize(ti_dq_mul(ti_dq_from_twist(self.twist[k]), G.dq[k]))
         self.iterations[None] += 1
@@ -705,11 +709,11 @@ class WarpSolver:
 
     # ------------------------------------------------------------------------ host API
 
-    def _linearize(self, o: WarpSolverOptions, it: int, assemble: bool) -> None:
+    def _linearize(self, o: WarpSolverOptions, it: int, assemble: bool, zero_blocks: bool = False) -> None:
         self._kernel_linearize(self.frame, int(it), int(bool(assemble)), float(o.lambda_data),
                                float(o.lambda_reg), float(o.robust_sigma), float(o.max_distance),
                                float(o.min_normal_dot), float(o.min_confidence), int(bool(o.only_foreground)),
-                               float(o.rotation_damping))
+                               float(o.rotation_damping), int(bool(zero_blocks)))
 
     def linearize(self, options: WarpSolverOptions | None = None) -> None:
         """Assemble JᵀWJ (``matrix``) and −JᵀWr (``rhs``) at the current transforms, without a step.
@@ -721,13 +725,17 @@ class WarpSolver:
         self.matrix.clear(None)
         self._linearize(o, 0, True)
 
-    def solve(self, options: WarpSolverOptions | None = None) -> tuple:
+    def solve(self, options: WarpSolverOptions | None = None, read: bool = True) -> tuple | None:
         """Run the Gauss–Newton iterations; return ``(iterations, energy)`` (metres²).
 
         Transforms start from ``graph.dq`` as they are; afterwards ``graph.dq``, ``graph.live_pos``
         and the surfels' ``live_*`` fields hold the result. The Python loop only launches kernels
         (module docstring for the count); the report is read once at the end and kept in
         ``last_result``. Logs a warning when the block matrix ran out of pairs.
+
+        ``read=False`` skips that read (the solve is then launches only and returns None): a
+        caller that reads ``report`` (6 f64, ``_REPORT_LEN``) together with its own values passes
+        them to ``take_report`` instead.
         """
         o = (options or self.options).validate()
         n_gn = int(o.gn_iterations)
@@ -736,21 +744,26 @@ class WarpSolver:
                              f"> history_capacity {self.history_capacity}")
         for it in range(n_gn):                                # launches only, no host read
             if it == 0:
-                self.matrix.clear(None)
-            else:
-                self.matrix.zero_values()
-            self._linearize(o, it, True)
+                self.matrix.clear(None)                       # a new pattern each frame
+            self._linearize(o, it, True, zero_blocks=it > 0)  # later steps keep the pattern
             self._step(o)
         self._linearize(o, n_gn, False)                       # the final state's energy
         self._kernel_finish()
-        r = self.report.to_numpy()                            # the one host read
+        self.last_result = None
+        if not read:
+            return None
+        self.take_report(self.report.to_numpy())              # the one host read
+        return self.last_result.iterations, self.last_result.energy
+
+    def take_report(self, r) -> "WarpSolverResult":
+        """``last_result`` from the 6 values of ``report`` read by the caller; logs the warning."""
         self.last_result = WarpSolverResult(iterations=int(r[0]), energy=float(r[1]), data_energy=float(r[2]),
                                             reg_energy=float(r[3]), correspondences=int(r[4]),
                                             dropped_blocks=int(r[5]))
         if self.last_result.dropped_blocks:
             log.warning("WarpSolver: %d block additions found no room in the %d-pair matrix: raise "
                         "pairs_per_node", self.last_result.dropped_blocks, self.matrix.capacity_pairs)
-        return self.last_result.iterations, self.last_result.energy
+        return self.last_result
 
     # ------------------------------------------------------------------------ numpy views
 

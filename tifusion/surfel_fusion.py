@@ -158,6 +158,12 @@ class _Reinit:
             s.ref_normal_radius[i] = s.live_normal_radius[i]
 
 
+# Layout of SurfelFusion._pack (f64): what one frame reads back after fusion.
+(_PACK_APPEND_START, _PACK_APPEND_COUNT, _PACK_SURFELS, _PACK_NODES, _PACK_DROPPED_SURFELS,
+ _PACK_DROPPED_NODES) = range(6)
+_PACK_REPORT = 6          # then the solver's report (its length), then the fusion counters
+
+
 @ti.data_oriented
 class _Counts:
     """The per-frame counts packed into one small field, so reading them is one host read."""
@@ -172,6 +178,22 @@ class _Counts:
     @ti.kernel
     def copy_node_count(self, g: ti.template(), out: ti.template()):
         out[None] = g.count[None]
+
+    @ti.kernel
+    def gather_after_fusion(self, s: ti.template(), g: ti.template(), stats: ti.template(),
+                            report: ti.template(), out: ti.template()):
+        """``_PACK_*`` layout: the append range, the counts, the solver's report and the fusion
+        counters, read together once after fusion (f64 holds every count exactly)."""
+        out[_PACK_APPEND_START] = ti.cast(s.last_append_start[None], ti.f64)
+        out[_PACK_APPEND_COUNT] = ti.cast(s.last_append_count[None], ti.f64)
+        out[_PACK_SURFELS] = ti.cast(s.count[None], ti.f64)
+        out[_PACK_NODES] = ti.cast(g.count[None], ti.f64)
+        out[_PACK_DROPPED_SURFELS] = ti.cast(s.dropped[None], ti.f64)
+        out[_PACK_DROPPED_NODES] = ti.cast(g.dropped[None], ti.f64)
+        for k in ti.static(range(report.shape[0])):
+            out[_PACK_REPORT + k] = ti.cast(report[k], ti.f64)
+        for k in ti.static(range(stats.shape[0])):
+            out[_PACK_REPORT + report.shape[0] + k] = ti.cast(stats[k], ti.f64)
 
 
 @ti.data_oriented
@@ -236,6 +258,18 @@ class SurfelFusion:
         self._counts_kernel = _Counts()
         #: (4,) i32: live surfels, live nodes, dropped surfels, dropped nodes (one read per frame).
         self._counts = ti.field(ti.i32, shape=4)
+        from tifusion.solvers.fusion import STAT_NAMES as _FUSION_STATS
+
+        try:
+            from tifusion.solvers.warp_solver import _REPORT_LEN
+        except ImportError:
+            _REPORT_LEN = 6
+        self._n_report = int(_REPORT_LEN)     # WarpSolver.report's length (a zero stand-in without one)
+        #: (_PACK_REPORT + report + fusion counters,) f64: the one read after fusion (_PACK_*).
+        self._pack = ti.field(ti.f64, shape=_PACK_REPORT + self._n_report + len(_FUSION_STATS))
+        self._no_report = ti.field(ti.f64, shape=self._n_report)
+        #: fusion counters of the last frame (``solvers.fusion.STAT_NAMES``), from the packed read.
+        self.fusion_stats = {}
         self._reinit = _Reinit()
         self._keep = ti.field(ti.i32, shape=c.capacity.surfels)
         self._count_before = ti.field(ti.i32, shape=())
@@ -309,7 +343,7 @@ class SurfelFusion:
             tm["rigid_icp"] = time.perf_counter() - t1
             if self.solver is not None:
                 t2 = time.perf_counter()
-                self.solver.solve(self._solver_options())
+                self.solver.solve(self._solver_options(), read=False)     # its report comes below
                 sync()
                 tm["warp_solve"] = time.perf_counter() - t2
             t3 = time.perf_counter()
@@ -317,10 +351,14 @@ class SurfelFusion:
             sync()
             tm["fusion"] = time.perf_counter() - t3
             t4 = time.perf_counter()
-            start, count = self.surfels.last_append_range()
+            pk = self._read_after_fusion()                                # one host read
+            start, count = int(pk[_PACK_APPEND_START]), int(pk[_PACK_APPEND_COUNT])
+            counts = [int(pk[_PACK_SURFELS]), int(pk[_PACK_NODES]), int(pk[_PACK_DROPPED_SURFELS]),
+                      int(pk[_PACK_DROPPED_NODES])]
             if count:
                 self._counts_kernel.copy_node_count(self.graph, self._count_before)    # no host read
-                self.builder.grow(start, count, node_init=self._node_init)
+                self.builder.grow(start, count, node_init=self._node_init)             # one host read
+                counts[1], counts[3] = self.builder.last_counts
                 from tifusion.solvers.warp import warp_nodes_counted, warp_surfels
 
                 warp_surfels(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, self.graph.dq,
@@ -334,11 +372,16 @@ class SurfelFusion:
                 self.reinitialise(reason)
                 sync()
                 tm["reinit"] = time.perf_counter() - t5
+                counts = None
+        if self.t == 0:
+            counts = None
+        if counts is None:                    # first frame, reinitialisation: read them afresh
+            self._counts_kernel.gather(self.surfels, self.graph, self._counts)
+            counts = [int(v) for v in self._counts.to_numpy()]               # one host read
         ti.sync()
         tm["total"] = time.perf_counter() - t0
         out = {k: 1e3 * v for k, v in tm.items()}
-        self._counts_kernel.gather(self.surfels, self.graph, self._counts)
-        n_s, n_n, d_s, d_n = (int(v) for v in self._counts.to_numpy())      # one host read
+        n_s, n_n, d_s, d_n = counts
         out.update(frame=self.t, surfels=n_s, nodes=n_n, dropped_surfels=d_s, dropped_nodes=d_n)
         for key, what, cap in (("dropped_surfels", "surfels", self.config.capacity.surfels),
                                ("dropped_nodes", "nodes", self.config.capacity.nodes)):
@@ -364,16 +407,30 @@ class SurfelFusion:
             o = dataclasses.replace(o, min_confidence=float(p.solver_min_confidence))
         return o
 
+    def _read_after_fusion(self):
+        """The append range, the counts, the solver's report and the fusion counters in one host
+        read (``_PACK_*``); hands the report to the solver and keeps the counters."""
+        from tifusion.solvers.fusion import STAT_NAMES as names
+
+        report = self.solver.report if self.solver is not None else self._no_report
+        self._counts_kernel.gather_after_fusion(self.surfels, self.graph, self.fuser._stats, report, self._pack)
+        pk = self._pack.to_numpy()
+        if self.solver is not None:
+            self.solver.take_report(pk[_PACK_REPORT:_PACK_REPORT + self._n_report])
+        base = _PACK_REPORT + self._n_report
+        self.fusion_stats = {name: int(pk[base + k]) for k, name in enumerate(names)}
+        return pk
+
     def _reinit_reason(self) -> str:
         """"periodic" when ``reinit_every`` frames have passed since the last reinitialisation,
         "quality" when the unexplained fraction of this frame's foreground measurements exceeds
-        ``reinit_unexplained`` (one host read of the fusion counters), else ""."""
+        ``reinit_unexplained`` (the fusion counters of the packed read after fusion), else ""."""
         p = self.config.pipeline
         since = self.t - self._last_reinit
         if p.reinit_every and since >= p.reinit_every:
             return "periodic"
         if p.reinit_unexplained > 0.0:
-            st = self.fuser.stats()
+            st = self.fusion_stats
             seen = st["matched"] + st["occupied"] + st["grazing"] + st["candidates"]
             self.unexplained = st["candidates"] / seen if seen else 0.0
             if since >= p.reinit_min_gap and self.unexplained > p.reinit_unexplained:
