@@ -32,8 +32,11 @@ kernel run back to back on the device, without Python in between):
 - fused operator (``BlockSparseMatrix``): 1 set-up + 1 per iteration + 1 finish;
   ``BlockSparseMatrix`` also offers ``accumulate_apply_dot_func`` (the product and pᵀAp in one
   pass over its blocks), with which an iteration is four device tasks inside its launch
-  instead of seven (``PCGSolver._func_iteration_lean``): on a GPU each task of a kernel is a
-  device-side launch of its own, and at a few hundred rows their fixed cost is the iteration's;
+  instead of seven (``PCGSolver._func_iteration_lean``, used on warm starts), and on a cold
+  start two (``PCGSolver._func_iteration_cg2``: CG in the Chronopoulos–Gear arrangement, one
+  reduction phase per iteration, the same iterates in exact arithmetic): on a GPU each task of
+  a kernel is a device-side launch of its own, and at a few hundred rows their fixed cost is
+  the iteration's;
 - operator with ``apply`` / ``diagonal_blocks`` only: 3 set-up (4 on a warm start: ``apply`` of
   x0) + 2 per iteration (``apply``, then the update kernel) + 1 finish;
 - then one host read of a 4-entry result field (itself a copy launch).
@@ -83,6 +86,17 @@ _S_RZ = 2       # rᵀ z at the start of the iteration
 _S_RZN = 3      # rᵀ z after the update
 _S_RR = 4       # rᵀ r after the update
 _N_SLOTS = 5
+
+# Slots of PCGSolver.cg2, a (3, _C_SLOTS) table indexed by iteration number mod 3 (the two-task
+# iteration, ``_func_iteration_cg2``): row j holds what iteration j produced.
+_C_G = 0        # γ_j = r_jᵀ u_j  (u = M⁻¹r)
+_C_RR = 1       # r_jᵀ r_j
+_C_UU = 2       # u_jᵀ u_j
+_C_DA = 3       # u_jᵀ A u_j (summed by the next iteration's product pass)
+_C_ALPHA = 4    # α_j (written by iteration j + 1)
+_C_ALIVE = 5    # 1 when iteration j was allowed to run (not stopped before it)
+_C_BROKE = 6    # 1 when iteration j met a non-positive curvature and did not update
+_C_SLOTS = 7
 
 
 def _require_taichi() -> None:
@@ -312,6 +326,8 @@ class BlockSparseMatrix:
             raise ValueError(f"BlockSparseMatrix: block_size must be >= 1, not {block_size}")
         self.capacity_rows = int(capacity_rows)
         self.capacity_pairs = int(capacity_pairs)
+        #: threads of the product-and-dot pass (each takes _DOT_CHUNK interleaved pairs).
+        self.apply_dot_threads = (self.capacity_pairs + _DOT_CHUNK - 1) // _DOT_CHUNK
         self.block_size = int(block_size)
         self.dtype = dtype
         self.hash_capacity = _next_pow2(2 * self.capacity_pairs)
@@ -486,32 +502,40 @@ class BlockSparseMatrix:
         its partial dot product with one atomic: a reduction costs capacity_pairs / _DOT_CHUNK
         atomics into the scalar whatever the grid size.
         """
-        ny = ti.static(min(y.shape[0], x.shape[0]))
-        nt = ti.static((self.capacity_pairs + _DOT_CHUNK - 1) // _DOT_CHUNK)
-        for c in range(nt):
+        for c in range(self.apply_dot_threads):
             if active[None] != 0:
-                n_pairs = ti.min(self.n_pairs[None], self.capacity_pairs)
-                acc = ti.cast(0.0, y.dtype)
-                for k in range(_DOT_CHUNK):
-                    p = c + k * nt
-                    if p < n_pairs:
-                        i = self.pair_row[p]
-                        j = self.pair_col[p]
-                        if j < ny:
-                            A = ti.cast(self.blocks[p], y.dtype)
-                            xi = ti.cast(x[i], y.dtype)
-                            if i != j:
-                                xj = ti.cast(x[j], y.dtype)
-                                Axj = A @ xj
-                                y[i] += Axj
-                                y[j] += A.transpose() @ xi
-                                acc += 2.0 * xi.dot(Axj)
-                            else:
-                                Axi = (0.5 * (A + A.transpose())) @ xi
-                                y[i] += Axi
-                                acc += xi.dot(Axi)
+                acc = self.apply_dot_chunk_func(x, y, c)
                 if acc != 0:
                     dot[dot_row[None], dot_col] += acc
+
+    @ti.func
+    def apply_dot_chunk_func(self, x: ti.template(), y: ti.template(), c):
+        """Thread ``c``'s share of ``accumulate_apply_dot_func`` (c < ``apply_dot_threads``):
+        y += its pairs' products; returns its partial xᵀAx (y's dtype). No top-level loop, so a
+        caller may run it inside a loop of its own over ``apply_dot_threads`` threads."""
+        ny = ti.static(min(y.shape[0], x.shape[0]))
+        nt = ti.static(self.apply_dot_threads)
+        n_pairs = ti.min(self.n_pairs[None], self.capacity_pairs)
+        acc = ti.cast(0.0, y.dtype)
+        for k in range(_DOT_CHUNK):
+            p = c + k * nt
+            if p < n_pairs:
+                i = self.pair_row[p]
+                j = self.pair_col[p]
+                if j < ny:
+                    A = ti.cast(self.blocks[p], y.dtype)
+                    xi = ti.cast(x[i], y.dtype)
+                    if i != j:
+                        xj = ti.cast(x[j], y.dtype)
+                        Axj = A @ xj
+                        y[i] += Axj
+                        y[j] += A.transpose() @ xi
+                        acc += 2.0 * xi.dot(Axj)
+                    else:
+                        Axi = (0.5 * (A + A.transpose())) @ xi
+                        y[i] += Axi
+                        acc += xi.dot(Axi)
+        return acc
 
     @ti.func
     def diagonal_blocks_func(self, out: ti.template()):
@@ -755,6 +779,10 @@ class PCGSolver:
         self.scalars = ti.field(dtype, shape=(2, _N_SLOTS))
         #: () i32: parity of the lean iteration about to run (row of ``scalars``).
         self.parity = ti.field(ti.i32, shape=())
+        #: (3, 7) dtype: the two-task iteration's scalars by iteration number mod 3 (_C_* slots).
+        self.cg2 = ti.field(dtype, shape=(3, _C_SLOTS))
+        #: (capacity,) B-vector dtype: s = (A + λI) p, kept by recurrence in the two-task iteration.
+        self.s = ti.Vector.field(block_size, dtype, shape=self.capacity_rows, layout=ti.Layout.SOA)
 
     # ------------------------------------------------------------------------ device pieces
     @ti.func
@@ -1028,7 +1056,140 @@ class PCGSolver:
                 self.n_loop[None] = 0
                 self.status[None] |= _STATUS_BREAKDOWN
 
+    # -------------------------------------------------- two-task iteration (Chronopoulos–Gear)
+    @ti.func
+    def _func_begin_cold_cg2(self, op: ti.template(), b: ti.template(), lam, tol2):
+        """Cold-start set-up of the two-task iteration: ``_func_begin_cold_lean``'s five tasks
+        (x = 0, r = b, the preconditioner, u = z = M⁻¹r and Ap (= w) = 0, with γ₀ = r₀ᵀu₀,
+        r₀ᵀr₀ and u₀ᵀu₀ — the lean set-up's pᵀp, p = z — copied into ``cg2`` row 0 by its
+        closing serial stretch, which costs no task of its own)."""
+        self._func_begin_cold_lean(op, b, lam, tol2)
+        for k in ti.static(range(_C_SLOTS)):
+            for j in ti.static(range(3)):
+                self.cg2[j, k] = 0
+        self.cg2[0, _C_G] = self.rz[None]
+        self.cg2[0, _C_RR] = self.rr[None]
+        self.cg2[0, _C_UU] = self.scalars[0, _S_PP]
+        self.cg2[0, _C_ALIVE] = ti.cast(self.active[None], self.dtype)
+
+    @ti.func
+    def _func_cg2_bookkeeping(self, m, tol2, check_every):
+        """Serial: the counters of iteration m − 1 (now complete) and whether iteration m runs
+        (returned, 0/1). Reads row (m − 1) mod 3 only."""
+        a = (m - 1) % 3
+        go = 0
+        alive = self.cg2[a, _C_ALIVE] != 0
+        if alive and self.cg2[a, _C_BROKE] != 0:
+            self.status[None] |= _STATUS_BREAKDOWN
+        elif alive:
+            go = 1
+            if m >= 2:
+                rr = self.cg2[a, _C_RR]
+                self.iterations[None] = m - 1
+                self.rr[None] = rr
+                self.rz[None] = self.cg2[a, _C_G]
+                self.residual[None] = ti.sqrt(rr / self.bb[None])
+                if m - 1 < self.history_capacity:
+                    self.history[m - 1] = self.residual[None]
+                if (m - 1) % check_every == 0 and rr <= ti.cast(tol2, self.dtype) * self.bb[None]:
+                    self.converged[None] = 1
+                    go = 0
+        return go
+
+    @ti.func
+    def _func_cg2_go(self, m, tol2, check_every):
+        """Whether iteration m runs, from row (m − 1) mod 3 (what every thread computes alike)."""
+        a = (m - 1) % 3
+        go = 0
+        if self.cg2[a, _C_ALIVE] != 0 and self.cg2[a, _C_BROKE] == 0:
+            go = 1
+            if m >= 2 and (m - 1) % check_every == 0 and \
+                    self.cg2[a, _C_RR] <= ti.cast(tol2, self.dtype) * self.bb[None]:
+                go = 0
+        return go
+
+    @ti.func
+    def _func_iteration_cg2(self, op: ti.template(), lam, tol2, m, check_every):
+        """Iteration m ≥ 1 of CG in the Chronopoulos–Gear arrangement: two device tasks.
+
+        1. w = A u_{m−1} and u_{m−1}ᵀ A u_{m−1} in one pass over the blocks (thread 0 also keeps
+           the counters of iteration m − 1, clears row m mod 3 and records whether m runs);
+        2. per row: β = γ_j/γ_{j−1}, α_j = γ_j / (δ_j − β γ_j/α_{j−1}) with δ_j = u_jᵀ(A + λI)u_j
+           (j = m − 1), p = u + βp, s = (w + λu) + βs, x += α_j p, r −= α_j s, u = M⁻¹r, w = 0,
+           and the sums γ_m, r_mᵀr_m, u_mᵀu_m.
+
+        The same iterates as ``_func_update`` in exact arithmetic (s = (A + λI)p by recurrence),
+        with one global reduction phase per iteration instead of two: the classic iteration needs
+        pᵀAp before it can update and rᵀz after, four tasks with the serial step between them.
+        ``m`` is the iteration's number (a runtime value: slots are rows m mod 3, so no task ever
+        reads a row another task of the same iteration is summing, and no serial task is needed).
+        Needs ``_func_begin_cold_cg2`` before iteration 1.
+        """
+        for c in range(op.apply_dot_threads):
+            go = self._func_cg2_go(m, tol2, check_every)
+            if c == 0:
+                b_ = m % 3
+                go0 = self._func_cg2_bookkeeping(m, tol2, check_every)
+                for k in ti.static((_C_G, _C_RR, _C_UU, _C_DA, _C_BROKE)):
+                    self.cg2[b_, k] = 0
+                self.cg2[b_, _C_ALIVE] = ti.cast(go0, self.dtype)
+            if go != 0:
+                acc = op.apply_dot_chunk_func(self.z, self.Ap, c)
+                if acc != 0:
+                    self.cg2[(m - 1) % 3, _C_DA] += acc
+        for i in range(self.capacity_rows):
+            b_ = m % 3
+            if i < self.n[None] and self.cg2[b_, _C_ALIVE] != 0:
+                lam_ = ti.cast(lam, self.dtype)
+                a = (m - 1) % 3
+                cp = (m + 1) % 3                 # row of iteration m − 2
+                g = self.cg2[a, _C_G]
+                delta = self.cg2[a, _C_DA] + lam_ * self.cg2[a, _C_UU]
+                beta = ti.cast(0.0, self.dtype)
+                den = delta
+                if m >= 2 and self.cg2[cp, _C_G] > 0 and self.cg2[cp, _C_ALPHA] != 0:
+                    beta = g / self.cg2[cp, _C_G]
+                    den = delta - beta * g / self.cg2[cp, _C_ALPHA]
+                if den > 0:
+                    alpha = g / den
+                    u = self.z[i]
+                    p = u
+                    sv = self.Ap[i] + lam_ * u
+                    if m >= 2:                   # (p and s of a previous solve never enter)
+                        p += beta * self.p[i]
+                        sv += beta * self.s[i]
+                    self.p[i] = p
+                    self.s[i] = sv
+                    self.x[i] += alpha * p
+                    r = self.r[i] - alpha * sv
+                    un = self.Minv[i] @ r
+                    self.r[i] = r
+                    self.z[i] = un
+                    self.Ap[i] = ti.Vector.zero(self.dtype, self.block_size)
+                    self.cg2[b_, _C_G] += r.dot(un)
+                    self.cg2[b_, _C_RR] += r.dot(r)
+                    self.cg2[b_, _C_UU] += un.dot(un)
+                    if i == 0:
+                        self.cg2[a, _C_ALPHA] = alpha
+                elif i == 0:
+                    self.cg2[b_, _C_BROKE] = 1
+
+    @ti.func
+    def _func_close_cg2(self, n, tol2, check_every):
+        """Serial, after iteration n: its counters, and ``active`` (1 when more iterations would
+        run)."""
+        self.active[None] = self._func_cg2_bookkeeping(n + 1, tol2, check_every)
+
     # ------------------------------------------------------------------------ kernels
+    @ti.kernel
+    def _kernel_begin_cold_cg2(self, op: ti.template(), b: ti.template(), lam: ti.f64, tol2: ti.f64):
+        self._func_begin_cold_cg2(op, b, lam, tol2)
+
+    @ti.kernel
+    def _kernel_iterate_cg2(self, op: ti.template(), lam: ti.f64, tol2: ti.f64, m: ti.i32,
+                            check_every: ti.i32):
+        self._func_iteration_cg2(op, lam, tol2, m, check_every)
+
     @ti.kernel
     def _kernel_begin_fused(self, op: ti.template(), b: ti.template(), x: ti.template(), warm: ti.i32,
                             lam: ti.f64, tol2: ti.f64, lean: ti.template()):
@@ -1069,8 +1230,11 @@ class PCGSolver:
         self._func_update(lam, tol2, check_every)
 
     @ti.kernel
-    def _kernel_finish(self, x: ti.template()):
-        """Copy the iterate out and gather the results into one small field."""
+    def _kernel_finish(self, x: ti.template(), cg2: ti.template(), n: ti.i32, tol2: ti.f64, check_every: ti.i32):
+        """Copy the iterate out and gather the results into one small field; with ``cg2``, first
+        close the two-task iteration after its iteration n (``_func_close_cg2``)."""
+        if ti.static(cg2):
+            self._func_close_cg2(n, tol2, check_every)
         for i in range(self.n[None]):
             x[i] = ti.cast(self.x[i], x.dtype)
         self.result[0] = ti.cast(self.iterations[None], ti.f64)
@@ -1107,13 +1271,18 @@ class PCGSolver:
         tol2 = float(o.tolerance) ** 2
         every = int(o.check_every)
         warm = 1 if warm_start else 0
+        two_task = False
         if self.is_lean(op):
             if warm_start:
                 self._kernel_begin_fused(op, b, x, warm, lam, tol2, True)
-            else:
-                self._kernel_begin_cold_lean(op, b, lam, tol2)
-            for _ in range(int(o.max_iterations)):           # launches only, no host read
-                self._kernel_iterate_lean(op, lam, tol2, every)
+                for _ in range(int(o.max_iterations)):       # launches only, no host read
+                    self._kernel_iterate_lean(op, lam, tol2, every)
+            else:                                            # the two-task iteration
+                self._kernel_begin_cold_cg2(op, b, lam, tol2)
+                n = int(o.max_iterations)
+                for m in range(1, n + 1):                    # launches only, no host read
+                    self._kernel_iterate_cg2(op, lam, tol2, m, every)
+                two_task = True
         elif self.is_fused(op):
             self._kernel_begin_fused(op, b, x, warm, lam, tol2, False)
             for _ in range(int(o.max_iterations)):           # launches only, no host read
@@ -1127,7 +1296,7 @@ class PCGSolver:
             for _ in range(int(o.max_iterations)):           # launches only, no host read
                 op.apply(self.p, self.Ap, self.active)
                 self._kernel_update(lam, tol2, every)
-        self._kernel_finish(x)
+        self._kernel_finish(x, two_task, int(o.max_iterations), tol2, every)
         res = self.result.to_numpy()                        # the one host read of the solve
         status = int(res[3])
         self.last_result = PCGResult(iterations=int(res[0]), residual=float(res[1]),

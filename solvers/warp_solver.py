@@ -57,19 +57,22 @@ Assembled rather than matrix-free because the 10 PCG iterations of a step then r
 node blocks (≈ 10 per node, a few thousand nodes) instead of re-reading every correspondence's
 24 Jacobian entries and scattering them with atomics 10 times: the correspondences outnumber
 the nodes ~100 to 1. The pattern is rebuilt at the first step of a solve (``clear``) and kept,
-values zeroed, for the later ones (``zero_values``; pairs new at a later step are inserted).
+values zeroed, for the later ones (the zeroing is the linearisation's first loop; pairs new at
+a later step are inserted).
 Cost to watch on the GPU: the data assembly makes 10 ``add_block`` calls per pair (hash look-up
 plus 36 float atomics); a node-sorted pair list (SurfelWarp's term-to-node index) would remove
 the atomics, and is the next step if it shows in the profile.
 
-Device side and launches. Per Gauss–Newton iteration: ``clear``/``zero_values`` (1), the
-linearisation (1: correspondences, both terms' energies, rhs and blocks as top-level loops of
-one kernel), PCG's set-up with its first iterations (1), the remaining iterations in launches of
+Device side and launches. Per Gauss–Newton iteration: ``clear`` (1, first step only), the
+linearisation (1: block zeroing, correspondences, both terms' energies, rhs and blocks as
+top-level loops of one kernel), PCG's set-up with its first iterations (1; the two-task
+iteration, ``PCGSolver._func_iteration_cg2``), the remaining iterations in launches of
 ``pcg_unroll`` (constructor; on CUDA all of them go into the first launch) and the copy of the
 solution with the twist update (1): three launches a step on CUDA, where each Python-side launch
 costs tens of microseconds and a top-level loop inside one a few; 12 on the CPU with the
-default 10 PCG iterations (unrolled copies cost compilation time there and buy nothing). After the loop: one more linearisation for the final energy (no
-assembly) and one kernel that re-warps the live surfels and nodes with the final transforms.
+default 10 PCG iterations (unrolled copies cost compilation time there and buy nothing). After
+the loop: one more linearisation for the final energy (no assembly) and one kernel that
+re-warps the live surfels and nodes with the final transforms.
 The Python loop only launches kernels; the one host read is the report at the end. (PCG is
 driven through ``PCGSolver``'s fused kernels rather than ``PCGSolver.solve``, which ends with a
 host read of its result.) Surfel and node counts are read on the device.
@@ -612,25 +615,28 @@ class WarpSolver:
             self.dropped_blocks[None] += self.matrix.dropped[None]
 
     @ti.func
-    def _func_pcg_iterations(self, lam, tol2, n: ti.template()):
-        """``n`` PCG iterations on ``matrix``, unrolled (each a no-op once converged)."""
-        for _ in ti.static(range(n)):
-            self.pcg._func_iteration_lean(self.matrix, lam, tol2, 1)
+    def _func_pcg_iterations(self, lam, tol2, m0, n: ti.template()):
+        """PCG iterations m0 … m0 + n − 1 on ``matrix`` (the two-task iteration), unrolled (each
+        a no-op once converged)."""
+        for k in ti.static(range(n)):
+            self.pcg._func_iteration_cg2(self.matrix, lam, tol2, m0 + k, 1)
 
     @ti.kernel
     def _kernel_step_begin(self, lam: ti.f64, tol2: ti.f64, n: ti.template()):
         """PCG set-up (cold start, block-Jacobi preconditioner) and its first ``n`` iterations."""
-        self.pcg._func_begin_cold_lean(self.matrix, self.rhs, lam, tol2)
-        self._func_pcg_iterations(lam, tol2, n)
+        self.pcg._func_begin_cold_cg2(self.matrix, self.rhs, lam, tol2)
+        self._func_pcg_iterations(lam, tol2, 1, n)
 
     @ti.kernel
-    def _kernel_step_iterate(self, lam: ti.f64, tol2: ti.f64, n: ti.template()):
-        """``n`` more PCG iterations."""
-        self._func_pcg_iterations(lam, tol2, n)
+    def _kernel_step_iterate(self, lam: ti.f64, tol2: ti.f64, m0: ti.i32, n: ti.template()):
+        """``n`` more PCG iterations, from iteration ``m0``."""
+        self._func_pcg_iterations(lam, tol2, m0, n)
 
     @ti.kernel
-    def _kernel_step_end(self):
-        """The PCG solution into ``twist``, then q̂_k ← normalise(dq_from_twist(ξ_k) q̂_k)."""
+    def _kernel_step_end(self, n_pcg: ti.i32, tol2: ti.f64):
+        """Close the PCG after its iteration ``n_pcg``, the solution into ``twist``, then
+        q̂_k ← normalise(dq_from_twist(ξ_k) q̂_k)."""
+        self.pcg._func_close_cg2(n_pcg, tol2, 1)
         G = self.graph
         for k in range(G.capacity):
             if k < self.pcg.n[None]:
@@ -648,9 +654,9 @@ class WarpSolver:
         done = u
         while done < n:
             k = min(u, n - done)
-            self._kernel_step_iterate(lam, tol2, k)
+            self._kernel_step_iterate(lam, tol2, done + 1, k)
             done += k
-        self._kernel_step_end()
+        self._kernel_step_end(n, tol2)
 
     @ti.kernel
     def _kernel_finish(self):

@@ -689,9 +689,11 @@ class _ApplyOnly:
 
 
 def test_lean_iteration_matches_classic_iterates(rig64, rng_seed):
-    """The lean iteration (product and pᵀAp in one pass, parity-split scalars) follows the
-    same iterates as the classic one: after 1, 4 and 12 iterations, cold and warm, the
-    solutions and the residual histories agree within TOL_F64 (relative)."""
+    """The lean iterations — on a warm start the four-task one (product and pᵀAp in one pass,
+    parity-split scalars), on a cold start the two-task one (Chronopoulos–Gear, rows by
+    iteration mod 3) — follow the same iterates as the classic one: after 1, 4 and 12
+    iterations, cold and warm, the solutions and the residual histories agree within TOL_F64
+    (relative), and convergence stops them at the same iteration."""
     rng = np.random.default_rng(rng_seed + 20)
     system = random_system(rng, 120)
     n = system["n"]
