@@ -66,12 +66,31 @@ from scipy.spatial.transform import Rotation
 from tifusion.fields.frame import PIXEL_SURFEL
 
 from .body_prior import pose_prior_arrays
+from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions
 from .lbs import lbs_forward, lbs_jacobian
 from .person_segmentation import PersonSegmenter, SegmentationOptions
 
-#: Arm poses of the hypotheses: upper-arm angle from vertical-down, degrees (out to the side).
-ARM_POSE_DEG = {"down": 10.0, "a": 45.0, "t": 90.0, "up": 160.0}
+#: Starting poses of the hypotheses, in the body's frame (+x the body's left, +y up, +z its
+#: front), given for the left side (the right one mirrors x): "arms" the world directions of the
+#: upper arm (shoulder → elbow) and the forearm (elbow → wrist); "legs" those of the thigh (hip →
+#: knee) and the shin (knee → ankle), the foot then kept level, None standing; "lean" degrees
+#: of forward trunk bend, shared over the spine joints. Every bone not named keeps its rest
+#: orientation relative to its parent. The set spans the poses a wide LM basin cannot cross
+#: between: arms at the sides, out, overhead, reaching forward, folded across the chest, and
+#: a squat (hips and knees bent, trunk forward, arms forward for balance).
+POSES = {
+    "down": {"arms": ((0.17, -0.98, 0.0), (0.17, -0.95, 0.26))},
+    "a": {"arms": ((0.71, -0.71, 0.0), (0.68, -0.68, 0.26))},
+    "t": {"arms": ((1.0, 0.0, 0.0), (0.97, 0.0, 0.26))},
+    "up": {"arms": ((0.34, 0.94, 0.0), (0.33, 0.91, 0.26))},
+    "forward": {"arms": ((0.15, -0.1, 0.98), (0.1, -0.05, 1.0))},
+    "crossed": {"arms": ((-0.05, -0.55, 0.83), (-0.95, 0.1, 0.3))},
+    "squat": {"arms": ((0.15, -0.1, 0.98), (0.1, -0.05, 1.0)),
+              "legs": ((0.1, -0.2, 0.97), (0.0, -0.9, -0.42)), "lean": 30.0},
+}
+#: The relaxed standing pose the small-rotation prior pulls towards (a hidden limb settles there).
+RELAXED_POSE = "down"
 
 _LANES = 256
 _MIN_Z = 0.05          # metres: body points nearer the camera plane are not projected
@@ -81,8 +100,8 @@ _MIN_Z = 0.05          # metres: body points nearer the camera plane are not pro
 class BodyFitOptions:
     """Options of the first-frame body fit. Lengths in metres, angles in degrees (hypotheses)."""
 
-    arm_poses: tuple = ("down", "a", "t", "up")
-    """Arm poses of the hypotheses (keys of ``ARM_POSE_DEG``)."""
+    poses: tuple = ("down", "a", "t", "up", "forward", "crossed", "squat")
+    """Starting poses of the hypotheses (keys of ``POSES``)."""
     headings_deg: tuple = (0.0, 90.0, -90.0, 180.0)
     """Turns of the hypotheses about the vertical, degrees (0: facing the camera)."""
     rigid_iterations: int = 5
@@ -91,7 +110,7 @@ class BodyFitOptions:
     """LM iterations over all unknowns for every hypothesis."""
     fine_iterations: int = 25
     """LM iterations for the ``keep_best`` best hypotheses."""
-    keep_best: int = 2
+    keep_best: int = 3
     """Hypotheses that go on to the fine stage."""
     sigma_start: float = 0.10
     """Geman–McClure scale at the first iteration, metres."""
@@ -104,9 +123,12 @@ class BodyFitOptions:
     w_body_to_data: float = 1.0
     """Weight of the body → data term (a mean over the body samples), unitless."""
     w_keypoints: float = 2.0
-    """Weight of the keypoint term (a mean over the 25 points times confidence), unitless."""
-    keypoint_sigma: float = 0.08
-    """Geman–McClure scale of the keypoint rows, metres in the image plane at the person."""
+    """Weight of the keypoint term in the rigid and coarse stages (a mean over the 25 points
+    times confidence), unitless: there the keypoints pick the heading and the limbs' sides."""
+    w_keypoints_fine: float = 0.2
+    """Weight of the keypoint term in the fine stage, unitless: there the depth leads."""
+    keypoint_sigma_px: float = 6.0
+    """Geman–McClure scale of the keypoint rows, pixels."""
     keypoint_min_confidence: float = 0.05
     """Keypoints below this confidence are not used."""
     w_joint_limit: float = 1e-2
@@ -129,9 +151,9 @@ class BodyFitOptions:
     """Hypotheses put the pelvis this far behind the points' centroid along the ray, metres."""
 
     def validate(self) -> "BodyFitOptions":
-        if not self.arm_poses or any(a not in ARM_POSE_DEG for a in self.arm_poses):
-            raise ValueError(f"BodyFitOptions.arm_poses must be a non-empty list of {sorted(ARM_POSE_DEG)}, "
-                             f"not {self.arm_poses!r}")
+        if not self.poses or any(a not in POSES for a in self.poses):
+            raise ValueError(f"BodyFitOptions.poses must be a non-empty list of {sorted(POSES)}, "
+                             f"not {self.poses!r}")
         if not self.headings_deg or not all(math.isfinite(float(h)) for h in self.headings_deg):
             raise ValueError(f"BodyFitOptions.headings_deg must be finite degrees, not {self.headings_deg!r}")
         for name, lo in (("rigid_iterations", 0), ("coarse_iterations", 0), ("fine_iterations", 0),
@@ -139,12 +161,12 @@ class BodyFitOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < lo:
                 raise ValueError(f"BodyFitOptions.{name} must be an integer >= {lo}, not {v!r}")
-        for name in ("sigma_start", "sigma_mid", "sigma_end", "keypoint_sigma", "lm_lambda",
+        for name in ("sigma_start", "sigma_mid", "sigma_end", "keypoint_sigma_px", "lm_lambda",
                      "body_sample_spacing"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"BodyFitOptions.{name} must be finite and > 0, not {v!r}")
-        for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_joint_limit",
+        for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_keypoints_fine", "w_joint_limit",
                      "w_small_rotation", "w_shape", "keypoint_min_confidence", "pelvis_behind"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -152,8 +174,8 @@ class BodyFitOptions:
         return self
 
     def hypotheses(self) -> list:
-        """[(arm pose, heading degrees), ...] in the order they run."""
-        return [(a, float(h)) for a in self.arm_poses for h in self.headings_deg]
+        """[(pose, heading degrees), ...] in the order they run."""
+        return [(a, float(h)) for a in self.poses for h in self.headings_deg]
 
 
 @dataclasses.dataclass
@@ -192,6 +214,29 @@ def body25_mapping(model) -> tuple:
     for b, vi in face_vertices(model.data.v_template, rest, roles).items():
         vertex[b] = vi
     return joint, vertex
+
+
+def _arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3) least rotation taking unit a onto unit b (a half turn about a normal when opposite)."""
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.clip(np.dot(a, b), -1.0, 1.0))
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        n = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(n) < 1e-6:
+            n = np.cross(a, [0.0, 1.0, 0.0])
+        return Rotation.from_rotvec(math.pi * n / np.linalg.norm(n)).as_matrix()
+    return Rotation.from_rotvec(axis / s * math.atan2(s, c)).as_matrix()
+
+
+def _hinge_fit(d: np.ndarray, axis: np.ndarray, t: np.ndarray) -> tuple:
+    """(angle error, ψ): the turn ψ about unit ``axis`` taking unit d nearest to unit t, radians."""
+    a = axis / np.linalg.norm(axis)
+    dp, tp = d - a * (a @ d), t - a * (a @ t)
+    psi = math.atan2(a @ np.cross(dp, tp), dp @ tp)
+    r = Rotation.from_rotvec(psi * a).apply(d)
+    return float(math.acos(np.clip(r @ t, -1.0, 1.0))), psi
 
 
 def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -261,6 +306,12 @@ class BodyFitter:
         self.lim_lo.from_numpy(prior["lo"].astype(np.float32))
         self.lim_hi.from_numpy(prior["hi"].astype(np.float32))
         self.lim_on.from_numpy(prior["limited"].astype(np.int32))
+        #: (K,) vec3 f32: the relaxed pose (``RELAXED_POSE``, root zero) the small-rotation rows
+        #: pull towards, axis-angle radians.
+        self.prior_mean = self.pose_template(RELAXED_POSE)
+        self.prior_mean[0] = 0.0
+        self.rot_mean = ti.Vector.field(3, ti.f32, shape=k)
+        self.rot_mean.from_numpy(self.prior_mean.astype(np.float32))
         #: (25,) i32: BODY_25 point → joint / template vertex (−1 none).
         self.kp_joint = ti.field(ti.i32, shape=25)
         self.kp_vertex = ti.field(ti.i32, shape=25)
@@ -321,6 +372,8 @@ class BodyFitter:
         # runtime scalars of the row kernel
         #: 0-D vec4 f32: (σ data, σ keypoints, keypoint scale s, keypoints on).
         self.scales = ti.Vector.field(4, ti.f32, shape=())
+        self._rigid = False
+        self._w_kp = self.options.w_keypoints
 
     # =========================================================================== host side
     def prepare(self, frame, use_mask=None, keypoints=None) -> int:
@@ -370,22 +423,88 @@ class BodyFitter:
         self._kp_scale = float(self.centroid[2]) / fx
         return n
 
-    def hypothesis_params(self, arm: str, heading_deg: float) -> np.ndarray:
+    def pose_template(self, name: str) -> np.ndarray:
+        """(K, 3) local axis-angle of the ``POSES`` entry ``name`` (root zero), float64.
+
+        Bones are aimed in order (parents first): a named bone's world rotation is the least
+        swing that takes its inherited rest direction onto the target; the rest follow their
+        parent (a foot below an aimed shin is levelled back to its rest orientation)."""
+        k = self.K
+        pose = np.zeros((k, 3))
+        roles = self._roles()
+        if roles is None:
+            return pose
+        spec = POSES[name]
+        rest = self.model.forward(np.zeros(self.B)).joints_rest.astype(np.float64)
+        parents = np.asarray(self.model.parents)
+        targets, level = {}, set()
+        for side, sx in (("left", 1.0), ("right", -1.0)):
+            m = np.array([sx, 1.0, 1.0])
+            chains = [("arms", f"{side}_upper_arm", f"{side}_forearm", f"{side}_hand"),
+                      ("legs", f"{side}_upper_leg", f"{side}_lower_leg", f"{side}_foot")]
+            for key, a, b, c in chains:
+                if spec.get(key) is None or not all(roles.has(r) for r in (a, b, c)):
+                    continue
+                d1, d2 = (np.asarray(d, np.float64) * m for d in spec[key])
+                targets[roles.joint(a)] = (roles.joint(b), d1 / np.linalg.norm(d1))
+                targets[roles.joint(b)] = (roles.joint(c), d2 / np.linalg.norm(d2))
+                if key == "legs":
+                    level.add(roles.joint(c))
+        lean = {}
+        if spec.get("lean") and roles.has("spine"):
+            chain = roles.chain("spine")
+            for j in chain:
+                lean[j] = math.radians(spec["lean"]) / len(chain)
+        world = np.zeros((k, 3, 3))
+        hinge = {targets[j][0]: j for j in targets if targets[j][0] in targets}
+        frames = self.prior["frames"]
+        for j in range(k):
+            Wp = world[parents[j]] if parents[j] >= 0 else np.eye(3)
+            L = np.eye(3)
+            if j in hinge.values():
+                # the upper bone: aimed, then twisted so its child (elbow / knee) reaches its own
+                # target by a flex alone (about the child's limit-frame flex axis)
+                child, t = targets[j]
+                d = rest[child] - rest[j]
+                W0 = _arc(Wp @ (d / np.linalg.norm(d)), t) @ Wp
+                gc, t2 = targets[child]
+                dc = rest[gc] - rest[child]
+                dc /= np.linalg.norm(dc)
+                best = None
+                for phi in np.radians(np.arange(-90.0, 91.0, 2.0)):
+                    W1 = Rotation.from_rotvec(phi * t).as_matrix() @ W0
+                    err, _ = _hinge_fit(W1 @ dc, W1 @ frames[child][0], t2)
+                    key = (round(err, 3), abs(phi))
+                    if best is None or key < best[0]:
+                        best = (key, W1)
+                L = Wp.T @ best[1]
+            elif j in hinge:
+                _, t = targets[j]
+                d = rest[targets[j][0]] - rest[j]
+                axis_local = frames[j][0]
+                _, psi = _hinge_fit(Wp @ (d / np.linalg.norm(d)), Wp @ axis_local, t)
+                L = Rotation.from_rotvec(psi * axis_local).as_matrix()
+            elif j in targets:
+                child, t = targets[j]
+                d = rest[child] - rest[j]
+                d = Wp @ (d / np.linalg.norm(d))
+                L = Wp.T @ _arc(d, t) @ Wp
+            elif j in lean:
+                L = Rotation.from_rotvec([lean[j], 0.0, 0.0]).as_matrix()
+            elif j in level:
+                L = Wp.T
+            world[j] = Wp @ L
+            if j > 0:
+                pose[j] = Rotation.from_matrix(L).as_rotvec()
+        pose[np.asarray(self.prior["locked"], bool)] = 0.0
+        return pose
+
+    def hypothesis_params(self, name: str, heading_deg: float) -> np.ndarray:
         """Initial x (U,) of one hypothesis (see the module docstring)."""
         k, b = self.K, self.B
         x = np.zeros(self.U)
-        pose = np.zeros((k, 3))
-        roles = self._roles()
+        pose = self.pose_template(name)
         rest = self.model.forward(np.zeros(b)).joints_rest.astype(np.float64)
-        target = math.radians(ARM_POSE_DEG[arm])
-        if roles is not None:
-            for side in ("left", "right"):
-                ua, fa = roles.joint(f"{side}_upper_arm"), roles.joint(f"{side}_forearm")
-                d = rest[fa] - rest[ua]
-                d /= np.linalg.norm(d)
-                rest_angle = math.acos(np.clip(-d[1], -1, 1))
-                side_axis = self.prior["frames"][ua][2]
-                pose[ua] = (target - rest_angle) * side_axis
         R_cm = np.diag([1.0, -1.0, -1.0])
         yaw = Rotation.from_euler("y", heading_deg, degrees=True).as_matrix()
         pose[0] = Rotation.from_matrix(R_cm @ yaw).as_rotvec()
@@ -410,9 +529,15 @@ class BodyFitter:
             return [end]
         return list(np.geomspace(start, end, n))
 
-    def run_stage(self, x0, iterations: int, sigmas, rigid: bool = False) -> tuple:
-        """Run LM from x0 (None: continue from x_cur); returns (x (U,), E, accepted steps) — one read."""
+    def run_stage(self, x0, iterations: int, sigmas, rigid: bool = False, keypoint_weight=None) -> tuple:
+        """Run LM from x0 (None: continue from x_cur); returns (x (U,), E, accepted steps) — one read.
+
+        ``rigid``: only the root rotation and translation move (their Jacobian columns are
+        formed in the row kernel, no LBS Jacobian pass); ``keypoint_weight``: the keypoint
+        term's weight in this stage (None: ``w_keypoints``)."""
         K, B = self.K, self.B
+        self._rigid = bool(rigid)
+        self._w_kp = self.options.w_keypoints if keypoint_weight is None else float(keypoint_weight)
         act = np.zeros(self.U, np.int32)
         if rigid:
             act[0:3] = 1
@@ -439,12 +564,13 @@ class BodyFitter:
 
     def _set_scales(self, sigma):
         o = self.options
-        self.scales[None] = [sigma, o.keypoint_sigma, self._kp_scale, 1.0 if self.has_keypoints else 0.0]
+        self.scales[None] = [sigma, o.keypoint_sigma_px * self._kp_scale, self._kp_scale,
+                             1.0 if self.has_keypoints else 0.0]
 
     def _eval(self, x_field, with_jac: bool, target: int):
         self._kernel_set_params(self.body, x_field)
         lbs_forward(self.body)
-        if with_jac:
+        if with_jac and not self._rigid:
             lbs_jacobian(self.body)
         self.knn.build(self.body.vertices, self.model.num_vertices)
         self.knn.query(self.points, self.num_points, *self.knn_out.fields())
@@ -454,11 +580,12 @@ class BodyFitter:
         o = self.options
         self._kernel_rows(self.body, self._frame, self.knn_out.indices, self.num_points,
                           o.w_data_to_body / max(self.num_points, 1), o.w_body_to_data / self.V,
-                          o.w_keypoints / 25.0, o.keypoint_min_confidence, o.w_joint_limit,
-                          o.w_small_rotation, o.w_shape, int(with_jac), target)
+                          self._w_kp / 25.0, o.keypoint_min_confidence, o.w_joint_limit,
+                          o.w_small_rotation, o.w_shape, int(with_jac), int(self._rigid), target)
 
     def evaluate_current(self, sigma):
-        """E(x_cur) at σ into e_cur (rows and Jacobian at x_cur left in the scratch)."""
+        """E(x_cur) at σ into e_cur (rows and the full Jacobian at x_cur left in the scratch)."""
+        self._rigid = False
         self._set_scales(sigma)
         self._eval(self.x_cur, True, 0)
 
@@ -466,7 +593,7 @@ class BodyFitter:
         """One LM iteration at robust scale σ (metres); launches only."""
         self._set_scales(sigma)
         self._eval(self.x_cur, True, 0)
-        self._kernel_normal_equations()
+        self._kernel_normal_equations(self.num_points)
         self._kernel_solve()
         self._eval(self.x_trial, False, 1)
         self._kernel_accept()
@@ -491,7 +618,8 @@ class BodyFitter:
         best = sorted(results, key=lambda h: results[h])[: o.keep_best]
         final = {}
         for hyp in best:
-            x, e, _ = self.run_stage(states[hyp], o.fine_iterations, s_fine or [o.sigma_end])
+            x, e, _ = self.run_stage(states[hyp], o.fine_iterations, s_fine or [o.sigma_end],
+                                     keypoint_weight=o.w_keypoints_fine)
             results[hyp] = e
             final[hyp] = (x, e)
         chosen = min(final, key=lambda h: final[h][1])
@@ -578,7 +706,7 @@ class BodyFitter:
     @ti.kernel
     def _kernel_rows(self, body: ti.template(), frame: ti.template(), nn: ti.template(), n_pts: ti.i32,
                      c_d2b: ti.f32, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32, c_lim: ti.f32,
-                     c_small: ti.f32, c_shape: ti.f32, with_jac: ti.i32, target: ti.i32):
+                     c_small: ti.f32, c_shape: ti.f32, with_jac: ti.i32, rigid: ti.i32, target: ti.i32):
         K = ti.static(self.K)
         B = ti.static(self.B)
         U = ti.static(self.U)
@@ -592,6 +720,9 @@ class BodyFitter:
         sigma = sc[0]
         intr = frame.intrinsics[None]
         fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+        # rigid stage: ∂x/∂θ_root,c = ω_c × (x − P_root) for every body point x, ω = J_l(θ_root) e_c
+        Jl = ti_so3_left_jacobian(body.pose[0])
+        p_root = body.joints[0]
         for r in range(self.R):
             res = 0.0
             w = 0.0
@@ -599,6 +730,7 @@ class BodyFitter:
             kind = 0          # 0 none, 1 vertex point-to-plane, 2 keypoint, 3 prior (own columns)
             vi = -1
             nrm = ti.Vector([0.0, 0.0, 0.0])
+            pos = ti.Vector([0.0, 0.0, 0.0])
             sign = 1.0
             if r < P:
                 if r < n_pts:
@@ -606,6 +738,7 @@ class BodyFitter:
                     if vi >= 0:
                         v = body.vertices[vi]
                         nrm = body.normals[vi]
+                        pos = v
                         res = nrm.dot(self.points[r] - v)
                         ee, ww = self._func_gm(res, sigma)
                         e = c_d2b * ee
@@ -626,6 +759,7 @@ class BodyFitter:
                         if self.person[pi, pj] != 0 and frame.valid[pi, pj] == PIXEL_SURFEL:
                             q = frame.vertex[pi, pj]
                             nrm = frame.normal[pi, pj]
+                            pos = v
                             res = nrm.dot(v - q)
                             ee, ww = self._func_gm(res, sigma)
                             e = c_b2d * ee
@@ -658,6 +792,7 @@ class BodyFitter:
                         e = c_kp * obs[2] * ee
                         w = c_kp * obs[2] * ww
                         kind = 2
+                        pos = X
                         # d res / d X = s (f / z e_axis − f x_axis / z² e_z)
                         nrm = ti.Vector([0.0, 0.0, 0.0])
                         nrm[axis] = sc[2] * f / X[2]
@@ -682,7 +817,7 @@ class BodyFitter:
                 j = (r - base_small) // 3
                 a = (r - base_small) % 3
                 if j > 0:
-                    res = body.pose[j][a]
+                    res = body.pose[j][a] - self.rot_mean[j][a]
                     w = c_small
                     e = c_small * res * res
                     kind = 4
@@ -699,7 +834,16 @@ class BodyFitter:
             if with_jac != 0:
                 for q in range(U):
                     val = 0.0
-                    if kind == 1:
+                    if rigid != 0 and (kind == 1 or kind == 2) and q < 3 * K + B:
+                        if q < 3:
+                            e_c = ti.Vector([ti.cast(q == 0, ti.f32), ti.cast(q == 1, ti.f32),
+                                             ti.cast(q == 2, ti.f32)])
+                            om = Jl @ e_c
+                            s_r = sign
+                            if kind == 2:
+                                s_r = 1.0
+                            val = s_r * nrm.dot(om.cross(pos - p_root))
+                    elif kind == 1:
                         if q < 3 * K:
                             val = sign * nrm.dot(body.jac_pose[q, vi])
                         elif q < 3 * K + B:
@@ -748,20 +892,27 @@ class BodyFitter:
                 self.e_trial[None] = acc
 
     @ti.kernel
-    def _kernel_normal_equations(self):
+    def _kernel_normal_equations(self, n_pts: ti.i32):
+        """JᵀWJ and JᵀWr over the live rows: the n_pts point rows, then every row from P_cap on."""
+        P = ti.static(self.P_cap)
+        R = ti.static(self.R)
         for p in range(self.n_pairs):
             a = self.pair_a[p]
             b = self.pair_b[p]
             acc = ti.cast(0.0, ti.f64)
             if self.active[a] != 0 and self.active[b] != 0:
-                for r in range(self.R):
+                for r in range(n_pts):
+                    acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
+                for r in range(P, R):
                     acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
             self.A[a, b] = acc
             self.A[b, a] = acc
         for a in range(self.U):
             acc = ti.cast(0.0, ti.f64)
             if self.active[a] != 0:
-                for r in range(self.R):
+                for r in range(n_pts):
+                    acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
+                for r in range(P, R):
                     acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
             self.g[a] = acc
 

@@ -26,7 +26,7 @@ JOINT_ERR_KP = 0.065    # metres, with keypoints, 160x120 (measured 5.5 cm): a r
 SEG_IOU = 0.85
 
 PRE = PreprocessOptions(border_px=4, bilateral_radius=2, foreground_far=4.5)
-FAST = BodyFitOptions(arm_poses=("down", "a", "up"), headings_deg=(0.0, 180.0), rigid_iterations=3,
+FAST = BodyFitOptions(poses=("down", "a", "up"), headings_deg=(0.0, 180.0), rigid_iterations=3,
                       coarse_iterations=6, fine_iterations=14, keep_best=1)
 
 
@@ -69,7 +69,7 @@ def _joint_error(model, res, joints):
 
 
 def test_options_are_validated():
-    for bad in (dict(arm_poses=("sideways",)), dict(sigma_end=0.0), dict(keep_best=0),
+    for bad in (dict(poses=("sideways",)), dict(sigma_end=0.0), dict(keep_best=0),
                 dict(w_shape=-1.0), dict(headings_deg=(float("nan"),))):
         with pytest.raises(ValueError, match=next(iter(bad))):
             BodyFitOptions(**bad).validate()
@@ -177,7 +177,7 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
             r3.append(kp_scale * (f_ * X[axis] / X[2] + c_ - kp[k, axis]))
         r4 = np_limit_residual(xx[: 3 * K], prior["frames"], prior["lo"], prior["hi"],
                                prior["limited"]).reshape(-1)
-        r5 = xx[3: 3 * K]
+        r5 = xx[3: 3 * K] - fitter.prior_mean.reshape(-1)[3:]
         r6 = xx[3 * K: 3 * K + B]
         return np.concatenate([r1, r2, np.array(r3), r4, r5, r6])
 
