@@ -376,14 +376,6 @@ class BlockSparseMatrix:
         """Zero every stored block and keep the pattern (the pairs and the hash table). One launch."""
         self._kernel_clear(-1, 0)
 
-    @ti.func
-    def zero_values_func(self, active):
-        """``zero_values`` as a device function: one top-level loop over the static pair capacity
-        (when ``active`` != 0), for a caller to fold into a kernel of its own."""
-        for p in range(self.capacity_pairs):
-            if active != 0 and p < self.n_pairs[None]:
-                self.blocks[p] = ti.Matrix.zero(self.dtype, self.block_size, self.block_size)
-
     @ti.kernel
     def _kernel_clear(self, n_rows: ti.i32, pattern: ti.i32):
         """Zero the live blocks; with ``pattern`` also empty the hash table and the pair list."""

@@ -602,9 +602,12 @@ class WarpSolver:
         self.energy_data[None] = 0.0
         self.energy_reg[None] = 0.0
         self.pairs[None] = 0
-        self.matrix.zero_values_func(zero_blocks)
-        for k in range(G.capacity):
-            self.rhs[k] = ti.Vector([0.0] * 6)
+        # rhs = 0 and (zero_blocks) the stored blocks = 0, in one loop (one device task)
+        for t in range(ti.static(max(G.capacity, self.matrix.capacity_pairs))):
+            if t < G.capacity:
+                self.rhs[t] = ti.Vector([0.0] * 6)
+            if zero_blocks != 0 and t < self.matrix.n_pairs[None] and t < self.matrix.capacity_pairs:
+                self.matrix.blocks[t] = ti.Matrix.zero(self.matrix.dtype, 6, 6)
         self._func_data_term(frame, assemble, lam_data, sigma, max_dist * max_dist, min_dot, c_min, only_fg)
         self._func_reg_term(assemble, lam_reg, mu_rot)
         if it < self.history_capacity:
