@@ -402,3 +402,23 @@ def test_node_edges(rig):
                 assert got[k, e] == pytest.approx(((W[vb[k]] - W[vb[m]]) ** 2).sum(), abs=TOL_F32)
             else:
                 assert got[k, e] == -1.0
+
+
+def test_classify_row_range(rig):
+    """classify_and_bind writes only rows start..start+count-1 (runs last: it changes the
+    surfels, not the module's snapshots)."""
+    surfels, binder, s0 = rig["surfels"], rig["binder"], rig["s"]
+    d = surfels.to_numpy()
+    d.pop("count")
+    d["body_ids"] = np.full_like(d["body_ids"], -7)
+    d["body_weights"] = np.full_like(d["body_weights"], 9.0)
+    d["on_body"] = np.full_like(d["on_body"], 5)
+    surfels.from_numpy(d)
+    start, count = 1000, 3000                               # body, garment, box and wall rows
+    binder.classify_and_bind(start, count)
+    got = surfels.to_numpy()
+    inside = np.zeros(len(d["on_body"]), bool)
+    inside[start:start + count] = True
+    for key in ("body_ids", "body_weights", "on_body"):
+        np.testing.assert_array_equal(got[key][inside], s0[key][inside], err_msg=key)
+        np.testing.assert_array_equal(got[key][~inside], d[key][~inside], err_msg=key)
