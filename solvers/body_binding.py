@@ -21,7 +21,7 @@ Three pieces, all on the device except the once-per-shape geodesic sampling
    away, where the nearest vertex may miss the closest face, the estimate can only be too
    large, and such points are far-body either way.
 
-   Interpolated skinning weights 𝒲(v) = Σ_i w̄_i 𝒲_{id_i} (an K-vector, K = the model's joint
+   Interpolated skinning weights 𝒲(v) = Σ_i w̄_i 𝒲_{id_i} (a K-vector, K = the model's joint
    count) are not stored: at 500k surfels and K = 31 they would take 62 MB, and every user needs
    only a blend of them. The device functions ``ti_surfel_joint_weight`` (one joint's weight),
    ``ti_surfel_skin_transform`` (the blended 4×4 transform Σ_i w̄_i Σ_k 𝒲_ik G_k of thesis eq. 8
@@ -37,7 +37,8 @@ Three pieces, all on the device except the once-per-shape geodesic sampling
    sample vertex's posed position (so on-body nodes lie on the posed body surface) with the
    identity transform. Every on-body surfel is then within (its nearest-vertex distance +
    spacing) of an on-body node: its nearest vertex is within the spacing of its sample along the
-   mesh, and a mesh path is never shorter than the straight line.
+   mesh, and a mesh path is never shorter than the straight line (the net is measured on the rest
+   shape; skinning stretches edges near the joints a little, so this holds to that stretch).
 
    Far-body nodes come from the existing voxel sampler (``GraphBuilder.sample_nodes`` with
    ``source_on_body = 0``) run after the on-body nodes, so far-body surfels already covered by an
@@ -49,15 +50,24 @@ Three pieces, all on the device except the once-per-shape geodesic sampling
    the body's nodes. On-body nodes get geodesic edges instead: their 8 geodesically nearest
    on-body nodes among the sample's ``GEODESIC_TABLE`` nearest samples within
    ``max_edge_length`` along the mesh. A Euclidean 8-NN would join the two legs, or an arm and
-   the torso, where they touch, and ARAP would then glue them together. Surfel → node neighbours
-   are the builder's (exact 4 nearest nodes in space, Gaussian weights).
+   the torso, where they touch, and ARAP would then glue them together (on the test scene, arms
+   down against the torso, 864 of 9656 Euclidean edges between on-body nodes join nodes 20 cm or
+   more apart along the mesh). A node whose table holds fewer than 8 nodes of the current graph
+   (at the edge of the observed region) keeps fewer edges. Surfel → node neighbours are the
+   builder's (exact 4 nearest nodes in space, Gaussian weights).
+
+Not covered here: graph growth in later frames. ``GraphBuilder.grow`` samples uncovered surfels
+of any kind by voxels; a node it seeds from an on-body surfel carries the on-body flag but no
+body vertex (``node_body_vertex`` -1). Placing later on-body nodes at samples needs the body
+posed in the reference frame, which the tracker does not keep yet.
 
 Frames. The binding works in the reference frame: call it when the body is posed to the
 reference surfels (first frame or reinitialisation: S_ref = S_live and the body's forward pass
 ran at the fitted pose), so ``body.vertices`` and ``surfels.ref_pos_conf`` share a frame.
 
-Host reads: ``classify_and_bind`` reads nothing; ``initialise_graph`` reads what the builder's
-calls read (the node count for the index rebuild and the sampler's one result vector).
+Host reads: ``classify_and_bind`` with an explicit count reads nothing (``count=None`` reads the
+live count); ``initialise_graph`` reads what the builder's calls read (the node count for the
+index rebuild and the sampler's one result vector); ``prepare`` reads the rest shape and faces.
 """
 
 import dataclasses
