@@ -25,7 +25,12 @@ wants; the voxel grid is indexed per voxel, which is what one-candidate-per-voxe
 import numpy as np
 import taichi as ti
 
+from . import sparse
 from .alloc import ti_reserve_row
+
+#: Members of a sampling voxel (tifusion.fields.sparse layout).
+VOXEL_MEMBERS = (("voxel_key", ti.i64, 1), ("voxel_src", ti.i32, 1), ("voxel_state", ti.i32, 1),
+                 ("voxel_pos", ti.f32, 3))
 
 from .surfels import CapacityError, _require_taichi
 
@@ -103,13 +108,14 @@ class DeformationGraph:
         # (inverted squared distance to the voxel centre) << 32 | (surfel capacity - surfel index);
         # voxel_src i32, that surfel's index; voxel_pos vec3 f32 metres, its reference position;
         # voxel_state i32, VOXEL_UNDECIDED / _ACCEPTED / _REJECTED.
-        self.voxel_key = ti.field(ti.i64)
-        self.voxel_src = ti.field(ti.i32)
-        self.voxel_state = ti.field(ti.i32)
-        self.voxel_pos = ti.Vector.field(3, ti.f32)
-        self.voxel_block_snode = ti.root.pointer(ti.ijk, nv // b)
-        self.voxel_snode = self.voxel_block_snode.bitmasked(ti.ijk, b)
-        self.voxel_snode.place(self.voxel_key, self.voxel_src, self.voxel_state, self.voxel_pos)
+        # A tree of its own with low SNode ids (tifusion.fields.sparse).
+        grid = sparse.cells(VOXEL_MEMBERS, nv // b, b)
+        self.voxel_key = grid["voxel_key"]
+        self.voxel_src = grid["voxel_src"]
+        self.voxel_state = grid["voxel_state"]
+        self.voxel_pos = grid["voxel_pos"]
+        self.voxel_block_snode = grid.block_snode
+        self.voxel_snode = grid.cell_snode
         # (nv/b)³ i32: 1 while a sampling call has claimed the block's activation.
         self._voxel_claim = ti.field(ti.i32, shape=(nv // b,) * 3)
         #: () ivec3: world voxel coordinates of local voxel (0, 0, 0) (even, so 2×2×2 cells align).

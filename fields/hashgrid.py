@@ -12,7 +12,12 @@ import numpy as np
 import taichi as ti
 from taichi.lang import impl as _ti_impl
 
+from . import sparse
+
 log = logging.getLogger("tifusion.hashgrid")
+
+#: Members of a grid cell (tifusion.fields.sparse layout): points in the cell, first slot.
+CELL_MEMBERS = (("cell_count", ti.i32, 1), ("cell_start", ti.i32, 1))
 
 # Smallest cell edge, metres: keeps a degenerate cloud (all points equal, extent 0) well defined.
 MIN_CELL_SIZE_M = 1e-6
@@ -98,6 +103,12 @@ class PointHashGrid:
     every consumer must treat it as arbitrary.
     """
 
+    @staticmethod
+    def reserve(copies: int = 1, cells_per_axis: int = 256, block_size: int = 8) -> None:
+        """Create the sparse cells of ``copies`` grids now, while SNode ids are low, for grids
+        constructed later with the same layout (see ``tifusion.fields.sparse``)."""
+        sparse.reserve(CELL_MEMBERS, int(cells_per_axis) // int(block_size), int(block_size), copies)
+
     def __init__(self, capacity: int, cells_per_axis: int = 256, block_size: int = 8):
         _require_taichi()
         if capacity < 1:
@@ -114,11 +125,12 @@ class PointHashGrid:
         # --- cells: sparse, indexed by integer cell coordinates in [0, cells_per_axis)³ ---
         # cell_count: i32, points in the cell. cell_start: i32, first slot of the cell's range in
         # sorted_index / sorted_position. Both 0 (and inactive) for empty cells.
-        self.cell_count = ti.field(ti.i32)
-        self.cell_start = ti.field(ti.i32)
-        self.block_snode = ti.root.pointer(ti.ijk, self.cells_per_axis // self.block_size)
-        self.cell_snode = self.block_snode.bitmasked(ti.ijk, self.block_size)
-        self.cell_snode.place(self.cell_count, self.cell_start)
+        # A tree of its own with low SNode ids (tifusion.fields.sparse; PointHashGrid.reserve).
+        grid = sparse.cells(CELL_MEMBERS, self.cells_per_axis // self.block_size, self.block_size)
+        self.cell_count = grid["cell_count"]
+        self.cell_start = grid["cell_start"]
+        self.block_snode = grid.block_snode
+        self.cell_snode = grid.cell_snode
 
         # --- points in cell order: dense (capacity,), the first `count` entries are live ---
         # sorted_index: i32, index into the caller's point field. sorted_position: vec3 f32,

@@ -110,6 +110,13 @@ class BodyRefineOptions:
     a stricter gate flips more pairs per step, and each flip is a jump of E."""
     dropped_cost: float = 1.0
     """E of a body vertex without a pair (1 = the saturation of ψ; see the module docstring)."""
+    visible_only: bool = True
+    """Only body vertices whose posed normal faces the camera (n · v < 0, camera at the origin of
+    the live frame) enter E_data; the others are out of the sum, neither paired nor dropped.
+    Seen from one camera the live surface is the front of the body: counting the unseen back as
+    dropped (cost 1 each) pulls the body into the surface to pair more of it — on a synthetic
+    wave sequence the root moved 6 cm toward the camera in one frame and the mean joint error
+    went from 1.3 to 5.4 cm. Off: every vertex counts (surfels all round the body)."""
     lm_lambda: float = 1e-3
     """Initial Levenberg–Marquardt damping, relative to diag(A)."""
     lm_down: float = 3.0
@@ -147,7 +154,7 @@ class BodyRefineOptions:
         a = self.normal_agreement
         if not (isinstance(a, (int, float)) and -1 <= a <= 1):
             raise ValueError(f"BodyRefineOptions.normal_agreement must be in [-1, 1], not {a!r}")
-        for name in ("solve_translation", "hold_locked_joints"):
+        for name in ("solve_translation", "hold_locked_joints", "visible_only"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"BodyRefineOptions.{name} must be a bool, not {getattr(self, name)!r}")
         if isinstance(self.held_joints, str) or not all(isinstance(n, str) for n in self.held_joints):
@@ -521,6 +528,11 @@ class BodyRefiner:
             if i0 >= 0:
                 if surfels.on_body[i0] != 0:
                     ok = 1
+            hidden = 0
+            if ti.static(self.options.visible_only):
+                if body.normals[i].dot(v) >= 0.0:     # faces away from the camera: not in E
+                    ok = 0
+                    hidden = 1
             if ok == 1:
                 # inverse-distance weights of the on-body surfels among the k nearest
                 wt = ti.Vector([0.0] * K_NEIGHBOURS)
@@ -576,7 +588,7 @@ class BodyRefiner:
             if ok == 0:
                 res = 0.0
                 w = 0.0
-                e = dropped
+                e = dropped * ti.cast(1 - hidden, ti.f32)
                 g = ti.Vector([0.0, 0.0, 0.0])
             self.res[i] = res
             self.wgt[i] = w

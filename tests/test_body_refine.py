@@ -60,7 +60,8 @@ def surfels():
 
 @pytest.fixture(scope="module")
 def refiner(model, surfels):
-    return BodyRefiner(model, surfels, BodyRefineOptions(iterations=WALL_ITERATIONS))
+    # surfels all round the body here: every vertex counts (visible_only off)
+    return BodyRefiner(model, surfels, BodyRefineOptions(iterations=WALL_ITERATIONS, visible_only=False))
 
 
 def _truth(model):
@@ -286,6 +287,22 @@ def test_rows_match_the_numpy_twin(small_problem):
     assert np.abs(lin["wgt"][same] - w_ref[same]).max() <= TOL_F32 * w_ref.max()
 
 
+def test_visible_only_drops_the_vertices_facing_away(model, surfels, small_problem):
+    """With ``visible_only`` the rows of vertices whose posed normal faces away from the camera
+    (n · v ≥ 0) are out of E (no pair, zero energy), and the others are the all-vertex rows."""
+    sp, lin = small_problem, small_problem["lin"]
+    vis = BodyRefiner(model, surfels, BodyRefineOptions(iterations=1, visible_only=True))
+    b, p, t = _split(model, sp["x"])
+    bp, pp, tp = _split(model, sp["x_prev"])
+    lv = vis.linearize(b, p, t, bp, pp, tp, surfel_count=len(sp["pos"]))
+    facing = np.einsum("ij,ij->i", sp["out"]["normals"], sp["out"]["vertices"]) < 0.0
+    assert 0.2 < facing.mean() < 0.8
+    assert not lv["paired"][~facing].any() and np.all(lv["row_e"][~facing] == 0.0)
+    assert np.array_equal(lv["paired"][facing], lin["paired"][facing])
+    assert np.abs(lv["row_e"][facing] - lin["row_e"][facing]).max() <= TOL_F32
+    assert lv["energy"] < lin["energy"]
+
+
 def test_jacobian_rows_match_finite_differences(model, small_problem):
     sp, lin, opt = small_problem, small_problem["lin"], small_problem["opt"]
     rows = (lin["nn_idx"] == sp["idx"]).all(1) & (sp["margin"] > TOL_GATE) & sp["paired"]
@@ -400,7 +417,7 @@ def test_device_state_variant_and_held_translation(model, surfels, refiner, scen
         t0 = scene["trans"] + [0.01, 0.0, 0.0]
         r2 = refiner.refine(b0, p0, t0, surfel_count=len(scene["pos"]), iterations=2)
     finally:
-        refiner.options = BodyRefineOptions(iterations=WALL_ITERATIONS)
+        refiner.options = BodyRefineOptions(iterations=WALL_ITERATIONS, visible_only=False)
     assert np.array_equal(r2.trans, t0)
     assert r2.energies[-1] < r2.energies[0]
 

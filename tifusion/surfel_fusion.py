@@ -383,6 +383,8 @@ class SurfelFusion:
         out = {k: 1e3 * v for k, v in tm.items()}
         n_s, n_n, d_s, d_n = counts
         out.update(frame=self.t, surfels=n_s, nodes=n_n, dropped_surfels=d_s, dropped_nodes=d_n)
+        if self.t > 0 and not (self.reinit_log and self.reinit_log[-1][0] == self.t):
+            out.update(append_start=start, append_count=count)     # the rows fusion appended
         for key, what, cap in (("dropped_surfels", "surfels", self.config.capacity.surfels),
                                ("dropped_nodes", "nodes", self.config.capacity.nodes)):
             before = self.timings[-1][key] if self.timings else 0

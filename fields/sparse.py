@@ -1,0 +1,121 @@
+"""Sparse cell grids (``pointer → bitmasked``), each in an SNode tree of its own with low ids.
+
+Taichi's LLVM runtime (CPU and CUDA) keeps per-SNode tables of ``MAX_SNODE_ID`` = 1024 entries
+(``taichi_max_num_snodes``: element lists, node allocators, ambient elements), indexed by the
+SNode's id, and fills them for **every** SNode of a tree that holds a sparse SNode. Ids are
+handed out program-wide in creation order, so a sparse grid created after a thousand other
+SNodes (one ``SurfelFusion`` uses about a thousand: every vector or matrix component is one)
+writes past those tables and corrupts the runtime: a crash later, elsewhere. Two rules keep it
+safe, and this module implements both:
+
+1. every sparse grid lives in a small tree of its own (``cells``), never in ``ti.root``'s
+   tree with the dense fields created before it (which would make all of them count);
+2. a grid whose ids would reach the limit is refused with a clear error instead; a program that
+   builds many containers calls ``reserve`` first, which creates the grids it will need while
+   the ids are still low, and ``cells`` then hands those out.
+
+Grids are identified by their layout (member names and types, blocks per axis, block size);
+a reservation is used by the next ``cells`` call with the same layout. Reservations belong to
+one Taichi runtime and are dropped when it is reset.
+"""
+
+import taichi as ti
+from taichi.lang import impl
+
+#: Size of the Taichi runtime's per-SNode tables: every SNode of a tree holding a sparse SNode
+#: must have a smaller id.
+MAX_SNODE_ID = 1024
+
+_state = {"runtime": None, "free": {}}
+
+
+class SparseCells:
+    """One ``pointer(ti.ijk, blocks) → bitmasked(ti.ijk, block)`` grid and its member fields.
+
+    ``block_snode``, ``cell_snode``: the two SNodes; ``fields``: name → the field placed in each
+    cell (``ti.field`` or ``ti.Vector.field``); ``ids``: the tree's SNode ids.
+    """
+
+    def __init__(self, block_snode, cell_snode, fields, ids):
+        self.block_snode = block_snode
+        self.cell_snode = cell_snode
+        self.fields = fields
+        self.ids = ids
+
+    def __getitem__(self, name):
+        return self.fields[name]
+
+
+def _free_lists():
+    rt = impl.get_runtime().prog
+    if _state["runtime"] is not rt:              # a new (or reset) Taichi runtime
+        _state["runtime"] = rt
+        _state["free"] = {}
+    return _state["free"]
+
+
+def _key(members, blocks, block):
+    return tuple((name, str(dtype), int(n)) for name, dtype, n in members), int(blocks), int(block)
+
+
+def _next_snode_id() -> int:
+    """The id the next SNode will get: read off a one-field dense tree (dense trees are harmless
+    at any id), so a grid that would pass the limit is refused before it exists."""
+    fb = ti.FieldsBuilder()
+    probe = ti.field(ti.i8)
+    fb.dense(ti.i, 1).place(probe)
+    fb.finalize()
+    return probe.snode.ptr.id + 1
+
+
+def _build(members, blocks, block) -> SparseCells:
+    n_ids = 3 + sum(int(n) for _, _, n in members)          # root, pointer, bitmasked, members
+    last = _next_snode_id() + n_ids - 1
+    if last >= MAX_SNODE_ID:
+        names = ", ".join(name for name, _, _ in members)
+        raise RuntimeError(
+            f"a sparse grid ({names}) would get SNode ids up to {last}, at or beyond the "
+            f"{MAX_SNODE_ID} that Taichi's sparse runtime can hold (its per-SNode tables would be "
+            f"overrun and memory corrupted); create sparse grids before the other containers: call "
+            f"tifusion.fields.sparse.reserve(...) first (tifusion.Reconstructor does), or use fewer "
+            f"containers in one Taichi runtime")
+    fb = ti.FieldsBuilder()
+    fields = {}
+    for name, dtype, n in members:
+        fields[name] = ti.field(dtype) if int(n) == 1 else ti.Vector.field(int(n), dtype)
+    block_snode = fb.pointer(ti.ijk, int(blocks))
+    cell_snode = block_snode.bitmasked(ti.ijk, int(block))
+    cell_snode.place(*fields.values())
+    ids = [block_snode.ptr.id, cell_snode.ptr.id]
+    for f in fields.values():
+        members_ = f._get_field_members() if hasattr(f, "_get_field_members") else [f]
+        ids += [m.ptr.snode().id for m in members_]
+    fb.finalize()
+    if max(ids) >= MAX_SNODE_ID:       # the prediction above failed: say so rather than corrupt
+        raise RuntimeError(f"sparse grid ({', '.join(fields)}) got SNode id {max(ids)} >= {MAX_SNODE_ID}")
+    return SparseCells(block_snode, cell_snode, fields, ids)
+
+
+def reserve(members, blocks: int, block: int, copies: int = 1) -> None:
+    """Create ``copies`` grids of this layout now, for later ``cells`` calls to take.
+
+    ``members``: sequence of (name, dtype, components) placed in every cell; ``blocks``: pointer
+    blocks per axis; ``block``: cells per block per axis.
+    """
+    free = _free_lists().setdefault(_key(members, blocks, block), [])
+    for _ in range(int(copies)):
+        free.append(_build(members, blocks, block))
+
+
+def cells(members, blocks: int, block: int) -> SparseCells:
+    """A grid of this layout: a reserved one if any is left, else a new tree (refused with a
+    RuntimeError when its SNode ids would reach ``MAX_SNODE_ID``)."""
+    free = _free_lists().get(_key(members, blocks, block))
+    if free:
+        return free.pop(0)
+    return _build(members, blocks, block)
+
+
+def reserved(members, blocks: int, block: int) -> int:
+    """Grids of this layout reserved and not yet taken."""
+    return len(_free_lists().get(_key(members, blocks, block), []))

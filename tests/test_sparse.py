@@ -1,0 +1,66 @@
+"""Sparse grids in trees of their own, and the SNode-id limit of Taichi's sparse runtime."""
+
+import numpy as np
+import pytest
+import taichi as ti
+
+from tifusion.fields import sparse
+from tifusion.fields.hashgrid import CELL_MEMBERS, PointHashGrid
+
+LAYOUT = (("a", ti.i32, 1), ("b", ti.f32, 3))
+
+
+def _many_snodes():
+    """Push the program's SNode ids past the limit: five dense trees of a 15×15 matrix field
+    (226 SNodes each; one tree may hold at most 1024)."""
+    out = []
+    for _ in range(5):
+        fb = ti.FieldsBuilder()
+        m = ti.Matrix.field(15, 15, ti.f32)
+        fb.dense(ti.i, 1).place(m)
+        fb.finalize()
+        out.append(m)
+    return out
+
+
+@ti.kernel
+def _touch(block: ti.template(), cell: ti.template(), a: ti.template(), n: ti.i32):
+    for i in range(n):
+        a[i, 2 * i % 16, 3] = i + 1
+
+
+@ti.kernel
+def _count(cell: ti.template(), a: ti.template()) -> ti.i32:
+    c = 0
+    for I in ti.grouped(cell):
+        c += a[I]
+    return c
+
+
+def test_grid_has_its_own_low_ids():
+    g = sparse.cells(LAYOUT, 4, 4)
+    assert max(g.ids) < sparse.MAX_SNODE_ID and len(g.ids) == 2 + 1 + 3   # pointer, bitmasked, members
+    _touch(g.block_snode, g.cell_snode, g["a"], 5)
+    assert _count(g.cell_snode, g["a"]) == sum(range(1, 6))
+
+
+def test_grid_past_the_limit_is_refused_and_a_reserved_one_is_used():
+    sparse.reserve(LAYOUT, 4, 4, copies=1)
+    PointHashGrid.reserve(1, cells_per_axis=64, block_size=8)
+    assert sparse.reserved(LAYOUT, 4, 4) == 1
+    _many_snodes()                                            # every later id is >= 1024
+    with pytest.raises(RuntimeError, match="1024"):
+        sparse.cells((("c", ti.i32, 1),), 4, 4)             # a layout nobody reserved
+    g = sparse.cells(LAYOUT, 4, 4)                           # the reservation, ids still low
+    assert sparse.reserved(LAYOUT, 4, 4) == 0 and max(g.ids) < sparse.MAX_SNODE_ID
+    _touch(g.block_snode, g.cell_snode, g["a"], 4)
+    assert _count(g.cell_snode, g["a"]) == 1 + 2 + 3 + 4
+    # a point grid built now takes its reserved cells and works
+    grid = PointHashGrid(16, cells_per_axis=64, block_size=8)
+    assert sparse.reserved(CELL_MEMBERS, 8, 8) == 0
+    pts = ti.Vector.field(3, ti.f32, shape=16)
+    pts.from_numpy(np.random.default_rng(0).uniform(0, 1, (16, 3)).astype(np.float32))
+    grid.build(pts, 16, 0.25)
+    assert int(grid.count[None]) == 16
+    with pytest.raises(RuntimeError, match="reserve"):
+        PointHashGrid(16, cells_per_axis=64, block_size=8)    # none left: refused, not corrupted

@@ -1,0 +1,219 @@
+"""``Reconstructor``: the surfel engine with the body — one call per depth frame.
+
+``Reconstructor(config, model).process(frame)`` runs ``SurfelFusion`` (preprocessing, rigid ICP,
+the warp-field solve, fusion, graph growth, reinitialisation) and keeps an SMPL-format body in
+step with the fused surface:
+
+1. first processed frame: the body is fitted to the frame's person points from several
+   starting poses (``solvers.body_fit``: segmentation, rigid alignment, Levenberg–Marquardt over
+   β, θ and the root translation, BODY_25 keypoints when the frame carries them), then the
+   surfels are bound to it (``solvers.body_binding``: on-body / far-body flag, 4 nearest body
+   vertices);
+2. every later frame: after fusion, β, θ and the translation are refined against the live
+   on-body surfels (``solvers.body_refine``, E_shape: point-to-surface distances of the posed
+   body vertices to the live surface, pulled toward the previous frame's values); the rows
+   fusion appended are bound to the refined body; after a reinitialisation of the surfel
+   model every surfel is bound again.
+
+This is the body fitted to the fused surface after each frame. Solving the pose jointly with
+the warp field (the body terms inside the Gauss–Newton solve) is the next step; the API stays.
+
+Per-frame records (``body_records``): frame index, status (``"reinitialised"``: the body was
+fitted from its starting poses; ``"tracked"``: refined from the previous frame; ``"skipped"``:
+the engine skipped the frame, the body kept), β, θ (3K,), translation (3,), joints (K, 3) in
+the camera frame of that frame, metres and radians. ``body_arrays()`` stacks them in the layout
+of ``body.npz``.
+"""
+
+import logging
+import time
+
+import numpy as np
+
+from .config import Config
+
+log = logging.getLogger("tifusion.reconstructor")
+
+#: Tracking status values of the per-frame records (``body.npz`` ``status``).
+STATUS_TRACKED = "tracked"
+STATUS_REINITIALISED = "reinitialised"
+STATUS_SKIPPED = "skipped"
+
+
+def _model_of(model):
+    from .body.model import SMPLModel
+
+    if model is None or (isinstance(model, str) and model == "builtin"):
+        return SMPLModel.builtin()
+    if isinstance(model, SMPLModel):
+        return model
+    return SMPLModel.from_name(model)
+
+
+class Reconstructor:
+    """Surfel fusion plus the body (module docstring).
+
+    Args:
+        config: a ``tifusion.Config`` (default: the defaults).
+        model: ``"builtin"``, a path of an SMPL-format model file, or an ``SMPLModel``.
+        intrinsics: the sequence's ``tifusion.io.Intrinsics`` (or given at ``run``).
+        body: False runs the surfel engine alone (no body records).
+        fit_options / refine_options / binding_options: options of the three body solvers
+            (``BodyFitOptions``, ``BodyRefineOptions``, ``BodyBindingOptions``; defaults when None).
+
+    Attributes: ``engine`` (the ``SurfelFusion``: its ``surfels``, ``graph`` and ``frame``
+    fields), ``model`` (the ``SMPLModel``; its ``fields`` hold the body posed at the last frame),
+    ``body_records`` (list of per-frame dicts, see the module docstring).
+    """
+
+    def __init__(self, config: Config | None = None, model="builtin", intrinsics=None, body: bool = True,
+                 fit_options=None, refine_options=None, binding_options=None, profile: bool = False):
+        from .surfel_fusion import SurfelFusion
+
+        self.config = config or Config()
+        if body:
+            # The point grids of the graph builder and the three body solvers, created while SNode ids are low (see
+            # tifusion.fields.sparse: sparse grids past the first 1024 ids corrupt the runtime).
+            from .fields.hashgrid import PointHashGrid
+
+            PointHashGrid.reserve(4)
+        self.engine = SurfelFusion(self.config, intrinsics, profile=profile)
+        self.use_body = bool(body)
+        self.model = _model_of(model) if self.use_body else None
+        self._fit_options = fit_options
+        self._refine_options = refine_options
+        self._binding_options = binding_options
+        self._fitter = self._refiner = self._binder = None
+        self.body_records = []
+        #: (β (B,), θ (3K,), t (3,)) of the last fitted or refined body, float64, or None.
+        self.body_params = None
+
+    # ---- the engine's view ------------------------------------------------------------------
+    @property
+    def surfels(self):
+        return self.engine.surfels
+
+    @property
+    def graph(self):
+        return self.engine.graph
+
+    @property
+    def frame(self):
+        return self.engine.frame
+
+    def live_surfels(self) -> dict:
+        """numpy copies of the live surfels (``SurfelFusion.live_surfels``)."""
+        return self.engine.live_surfels()
+
+    def body_mesh(self):
+        """(vertices (N, 3) float32 metres, faces (F, 3) int) of the body at the last frame, or None."""
+        if self.body_params is None:
+            return None
+        out = self.model.forward(*self.body_params)
+        return out.vertices, self.model.faces
+
+    # ---- per frame ----------------------------------------------------------------------------
+    def _build_body(self):
+        from .solvers.body_binding import BodyBinder, BodyBindingOptions
+        from .solvers.body_fit import BodyFitOptions, BodyFitter
+        from .solvers.body_refine import BodyRefineOptions, BodyRefiner
+
+        e = self.engine
+        self._fitter = BodyFitter(self.model, e.frame.height, e.frame.width,
+                                  self._fit_options or BodyFitOptions())
+        self._refiner = BodyRefiner(self.model, e.surfels, self._refine_options or BodyRefineOptions())
+        self._binder = BodyBinder(e.surfels, self.model.fields, e.builder,
+                                  self._binding_options or BodyBindingOptions())
+
+    def _record(self, frame, status, t_ms):
+        b, p, tr = self.body_params
+        joints = self.model.forward(b, p, tr).joints
+        self.body_records.append({"frame": int(getattr(frame, "index", len(self.body_records))),
+                                  "status": status, "betas": np.array(b, np.float64),
+                                  "pose": np.array(p, np.float64), "trans": np.array(tr, np.float64),
+                                  "joints": np.asarray(joints, np.float64), "ms": float(t_ms)})
+
+    def _fit(self, frame):
+        """Fit the body to the engine's preprocessed frame and bind every surfel to it."""
+        kp = getattr(frame, "keypoints", None)
+        res = self._fitter.fit(self.engine.frame, keypoints=kp)
+        self.body_params = (res.betas.copy(), res.pose.copy(), res.trans.copy())
+        self.model.forward(*self.body_params)            # the body fields posed at the fit
+        n = self.engine.surfels.live_count()
+        if n:
+            self._binder.classify_and_bind(0, n)
+        log.info("body fitted at frame %s from the %s start (residual %.4g, %d points)",
+                 getattr(frame, "index", "?"), res.hypothesis, res.residual, res.points)
+
+    def process(self, frame) -> dict:
+        """Advance one frame (a ``tifusion.io.Frame``); the engine's dict plus ``body`` (ms) and
+        ``body_status``."""
+        if self.use_body and self._fitter is None:
+            # Every field is allocated before the first kernel runs: the body solvers' fields
+            # join the engine's before any launch (sparse grids of a tree added after kernels
+            # have run crashed the CPU backend in graph sampling).
+            e = self.engine
+            if not e._built:
+                if e.intrinsics is None:
+                    raise ValueError("Reconstructor: intrinsics are needed (pass them to the constructor)")
+                e._build(e.intrinsics)
+            self._build_body()
+        info = self.engine.process(frame)
+        if not self.use_body:
+            return info
+        t0 = time.perf_counter()
+        if "skipped" in info:
+            if self.body_params is not None:
+                self._record(frame, STATUS_SKIPPED, 0.0)
+            info["body_status"] = STATUS_SKIPPED
+            return info
+        if self.body_params is None:
+            self._fit(frame)
+            status = STATUS_REINITIALISED
+        else:
+            b, p, tr = self.body_params
+            res = self._refiner.refine(b, p, tr, surfel_count=int(info["surfels"]))
+            self.body_params = (res.betas, res.pose, res.trans)
+            status = STATUS_TRACKED
+            # the body fields are posed at the result: bind what fusion appended, or everything
+            # after the surfel model was rebuilt
+            if "reinit_reason" in info:
+                if info["surfels"]:
+                    self._binder.classify_and_bind(0, int(info["surfels"]))
+            elif info.get("append_count"):
+                self._binder.classify_and_bind(int(info["append_start"]), int(info["append_count"]))
+        ms = 1e3 * (time.perf_counter() - t0)
+        info["body"] = ms
+        info["body_status"] = status
+        self._record(frame, status, ms)
+        return info
+
+    def run(self, sequence, callback=None, max_frames=None) -> list:
+        """Process every frame of a ``tifusion.io`` sequence (prefetched); returns the records."""
+        if self.engine.intrinsics is None:
+            self.engine.intrinsics = sequence.intrinsics
+        for i, fr in enumerate(sequence.frames(prefetch=4)):
+            if max_frames is not None and i >= max_frames:
+                break
+            info = self.process(fr)
+            if callback is not None:
+                callback(self, info)
+        return self.body_records
+
+    # ---- outputs ------------------------------------------------------------------------------
+    def body_arrays(self) -> dict:
+        """The records stacked as ``body.npz`` holds them: ``betas`` (B,) (the last frame's),
+        ``poses`` (T, 3K), ``trans`` (T, 3), ``joints`` (T, K, 3) camera frame metres,
+        ``joint_names`` (K,), ``frames`` (T,) frame indices, ``status`` (T,) strings."""
+        r = self.body_records
+        K = self.model.num_joints
+        B = self.model.num_betas
+        return {
+            "betas": r[-1]["betas"] if r else np.zeros(B),
+            "poses": np.array([x["pose"] for x in r]).reshape(-1, 3 * K),
+            "trans": np.array([x["trans"] for x in r]).reshape(-1, 3),
+            "joints": np.array([x["joints"] for x in r]).reshape(-1, K, 3),
+            "joint_names": np.array(self.model.joint_names),
+            "frames": np.array([x["frame"] for x in r], np.int64),
+            "status": np.array([x["status"] for x in r]),
+        }
