@@ -17,7 +17,7 @@ from .runtime import current_arch, init
 
 __version__ = "0.1.0"
 
-__all__ = ["init", "current_arch", "SMPLModel", "SurfelFusion", "Config", "__version__"]
+__all__ = ["init", "current_arch", "SMPLModel", "SurfelFusion", "Reconstructor", "Config", "__version__"]
 
 
 def __getattr__(name):
@@ -30,6 +30,10 @@ def __getattr__(name):
         from .surfel_fusion import SurfelFusion
 
         return SurfelFusion
+    if name == "Reconstructor":
+        from .reconstructor import Reconstructor
+
+        return Reconstructor
     if name == "Config":
         from .config import Config
 
