@@ -4,7 +4,10 @@ Each frame is the last of a short synthetic sequence (``tifusion.synth``: a proc
 sampled at the time that shows the pose, Kinect noise, floor and wall, a loose garment and a held
 object unless the case turns them off). The fit (``tifusion.solvers.body_fit``) runs on the
 preprocessed frame with its mask, without and with the BODY_25 keypoints written with it; the
-metric is the mean joint error over the model's joints against ``gt.npz``, metres.
+metric is the mean joint error over the model's joints against ``gt.npz``, metres (the issue's
+target); beside it the mean over the main joints only (those a BODY_25 point names: no fingers,
+thumbs, zero-length hip links or spine segments between), where the depth decides the hands'
+and fingers' orientation least.
 
     python benchmarks/eval_body_init.py [--size 320x240] [--out benchmarks/results/body_init_eval.md]
 
@@ -86,6 +89,7 @@ def main(argv=None):
                             foreground_far=4.5)
     opts = BodyFitOptions()
     fitter = BodyFitter(model, h, w, opts)
+    main_joints = np.unique(fitter.kp_joint_np[fitter.kp_joint_np >= 0])
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for case in CASES[: args.cases]:
@@ -101,21 +105,30 @@ def main(argv=None):
                 out = model.forward(res.betas, res.pose, res.trans)
                 err = np.linalg.norm(out.joints - joints, axis=1)
                 row += [float(err.mean()), float(err.max()), res.hypothesis, dt]
+                row.append(float(err[main_joints].mean()))
             rows.append(row)
             print(f"{row[0]:22s} no kp {100 * row[1]:5.1f} cm (max {100 * row[2]:5.1f}) {row[3]}  "
-                  f"kp {100 * row[5]:5.1f} cm (max {100 * row[6]:5.1f}) {row[7]}  "
-                  f"{row[4]:.1f}+{row[8]:.1f} s", flush=True)
+                  f"kp {100 * row[6]:5.1f} cm (max {100 * row[7]:5.1f}) {row[8]}  "
+                  f"{row[4]:.1f}+{row[9]:.1f} s", flush=True)
+    # row: name, mean, max, hyp, time, main-joint mean (no keypoints), then the same with keypoints
     n_ok = sum(r[1] <= TARGET_NO_KP for r in rows)
-    n_kp = sum(r[5] <= TARGET_KP for r in rows)
-    lines = ["| frame | mean joint error, no keypoints (cm) | max (cm) | hypothesis | "
-             "with keypoints (cm) | max (cm) | hypothesis | fit time s (no kp / kp) |",
-             "|---|---|---|---|---|---|---|---|"]
+    n_kp = sum(r[6] <= TARGET_KP for r in rows)
+    n_kp5 = sum(r[6] <= TARGET_NO_KP for r in rows)
+    times = [r[4] for r in rows] + [r[9] for r in rows]
+    lines = ["| frame | no keypoints: mean (cm) | max | main joints | hypothesis | "
+             "with keypoints: mean (cm) | max | main joints | hypothesis | fit time s (no kp / kp) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r[0]} | {100 * r[1]:.1f} | {100 * r[2]:.1f} | {r[3][0]}, {r[3][1]:+.0f}° | "
-                     f"{100 * r[5]:.1f} | {100 * r[6]:.1f} | {r[7][0]}, {r[7][1]:+.0f}° | {r[4]:.1f} / {r[8]:.1f} |")
+        lines.append(f"| {r[0]} | {100 * r[1]:.1f} | {100 * r[2]:.1f} | {100 * r[5]:.1f} | {r[3][0]}, {r[3][1]:+.0f}° | "
+                     f"{100 * r[6]:.1f} | {100 * r[7]:.1f} | {100 * r[10]:.1f} | {r[8][0]}, {r[8][1]:+.0f}° | "
+                     f"{r[4]:.1f} / {r[9]:.1f} |")
     summary = (f"Without keypoints: {n_ok} of {len(rows)} at ≤ {100 * TARGET_NO_KP:.0f} cm "
-               f"(mean {100 * np.mean([r[1] for r in rows]):.1f} cm). With keypoints: {n_kp} of "
-               f"{len(rows)} at ≤ {100 * TARGET_KP:.0f} cm (mean {100 * np.mean([r[5] for r in rows]):.1f} cm).")
+               f"(mean {100 * np.mean([r[1] for r in rows]):.1f} cm; main joints "
+               f"{100 * np.mean([r[5] for r in rows]):.1f} cm). With keypoints: {n_kp} of {len(rows)} at "
+               f"≤ {100 * TARGET_KP:.0f} cm, {n_kp5} at ≤ {100 * TARGET_NO_KP:.0f} cm (mean "
+               f"{100 * np.mean([r[6] for r in rows]):.1f} cm; main joints "
+               f"{100 * np.mean([r[10] for r in rows]):.1f} cm). Fit time: mean {np.mean(times):.1f} s, "
+               f"median {np.median(times):.1f} s.")
     text = "\n".join(lines) + "\n\n" + summary + "\n"
     print(text)
     if args.out:
@@ -125,7 +138,8 @@ def main(argv=None):
                f"(2-core CPU). Frames {w}x{h}, Kinect noise, floor and wall, garment and held object "
                f"unless the case says otherwise; the frame's mask is used; default BodyFitOptions "
                f"({len(opts.hypotheses())} hypotheses). Error: mean (and max) over the built-in body's "
-               f"{model.num_joints} joints against gt.npz.\n\n" + text)
+               f"{model.num_joints} joints against gt.npz; \"main joints\": the mean over the "
+               f"{main_joints.size} joints a BODY_25 point names.\n\n" + text)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(doc)
     return 0

@@ -8,18 +8,25 @@ first pose from a network on the RGB image; here it comes from the depth itself:
    planes out, the nearest region in). Points are taken on a stride-``data_stride_px`` grid of
    the person pixels and compacted in row order (a per-row count, a serial prefix over rows and
    a per-row write: deterministic, no atomics).
-2. Hypotheses: every arm pose of ``arm_poses`` (upper arms ``ARM_POSE_DEG`` degrees from
-   vertical-down, out to the side: arms down / A-pose / T-pose / up) × every heading of
-   ``headings_deg`` (a turn about the vertical: facing the camera, ±90°, 180°). Each starts with
-   β = 0, its pelvis 8 cm behind the person points' centroid, upright in the camera frame.
+2. Hypotheses: every starting pose of ``poses`` (``POSES``: arms down / A-pose / T-pose / up /
+   reaching forward / folded across the chest, and a squat) × every heading of ``headings_deg``
+   (a turn about the vertical: facing the camera, ±90°, 180°). A pose aims its named bones at
+   directions of the body's frame, parents first; the upper arm (thigh) is twisted about itself
+   so the elbow (knee) reaches its target by a flex alone, inside the joint-limit box. Each
+   starts with β = 0, its pelvis 8 cm behind the person points' centroid, upright in the camera
+   frame.
 3. Per hypothesis, a rigid stage (``rigid_iterations``: only the root rotation and translation
-   are free, i.e. a 6-DoF ICP of the body to the points, re-associating every iteration), then
-   Levenberg–Marquardt over (θ, β, translation) for ``coarse_iterations``. The ``keep_best``
-   hypotheses with the lowest objective go on for ``fine_iterations``; the lowest objective at
-   the end is the result. The robust scale σ falls geometrically from ``sigma_start`` to
-   ``sigma_mid`` over the coarse stage and to ``sigma_end`` over the fine one (wide basins
-   first, precise fits last); every hypothesis runs the same schedule, so their objectives are
-   compared at the same σ.
+   are free, i.e. a 6-DoF ICP of the body to the points, re-associating every iteration; its
+   Jacobian columns ω_c × (x − P_root) are formed in the row kernel, so the stage skips the LBS
+   Jacobian pass), then Levenberg–Marquardt over (θ, β, translation) for ``coarse_iterations``.
+   The ``keep_best`` hypotheses with the lowest objective go on for ``fine_iterations``; the
+   lowest objective at the end is the result. The robust scale σ falls geometrically from
+   ``sigma_start`` to ``sigma_mid`` over the coarse stage and to ``sigma_end`` over the fine one
+   (wide basins first, precise fits last); every hypothesis runs the same schedule, so their
+   objectives are compared at the same σ. Keypoints weigh ``w_keypoints`` in the rigid and
+   coarse stages (they pick the heading and the limbs' sides among the hypotheses) and
+   ``w_keypoints_fine`` in the fine one (the depth sets the final pose; the keypoints' pixel
+   noise is ~1 cm at the person).
 
 Objective, E(x) = Σ_rows c_r ρ(r_r) with x = (θ (3K), β (B), t (3)), U = 3K + B + 3 unknowns:
 
@@ -34,11 +41,13 @@ Objective, E(x) = Σ_rows c_r ρ(r_r) with x = (θ (3K), β (B), t (3)), U = 3K 
 * keypoints (2 rows per BODY_25 point with confidence ≥ ``keypoint_min_confidence``): the mapped
   joint or vertex X (``body25_mapping``: the table of ``tifusion.body.keypoints``) projected,
   r = s (π(X) − k) with s = z̄ / f (z̄ the points' mean depth), i.e. the image-plane error in
-  metres at the person's distance; ρ is Geman–McClure with ``keypoint_sigma``;
-  c = ``w_keypoints`` · confidence / 25.
+  metres at the person's distance; ρ is Geman–McClure with scale s · ``keypoint_sigma_px`` (a
+  robust kernel in pixels); c = w · confidence / 25, w the stage's keypoint weight.
 * pose prior (``solvers.body_prior``): per limited joint three rows, the excess of its limit-frame
   coordinates over the table's range (0 inside), c = ``w_joint_limit``; per non-root joint three
-  rows θ_j (the small-rotation penalty), c = ``w_small_rotation``; plain squares.
+  rows θ_j − θ̄_j (the small-rotation penalty towards the relaxed standing pose θ̄ of
+  ``RELAXED_POSE``: a limb the camera cannot see settles hanging, not at the rest A-pose),
+  c = ``w_small_rotation``; plain squares.
 * shape prior: B rows β_b, c = ``w_shape``.
 
 Normals and associations are held fixed within a step (the usual point-to-plane linearisation);
@@ -48,7 +57,8 @@ the rows carry weights c ω(r), ω = (σ²/(r² + σ²))² (ψ'(r)/2r of Geman�
 Device side, per LM iteration (no host read): set the parameters, LBS forward + Jacobian, KNN
 build + query, one row kernel (residuals, weights, dense Jacobian rows (U, R) f32 and the energy,
 summed per lane then over lanes), the normal equations (one thread per upper-triangle entry of
-JᵀWJ and per entry of JᵀWr, each summing its rows in float64: per-thread sums, no atomics), the
+JᵀWJ and per entry of JᵀWr, each summing the live rows — the frame's points, then every row
+after the point block — in float64: per-thread sums, no atomics), the
 damped solve (A + λ diag(A)) δ = −g in ONE device thread (dense Cholesky in float64: U ≈ 106 for
 the built-in body, ~2·10⁵ flops, cheaper than a launch's worth of host round trips and keeps the
 loop free of reads; on a GPU the single thread costs a few ms at most, noted in the report), then

@@ -11,7 +11,7 @@ from conftest import TOL_F32
 from tifusion import SMPLModel
 from tifusion.fields.frame import Frame
 from tifusion.io import open_sequence
-from tifusion.solvers.body_fit import BodyFitOptions, BodyFitter
+from tifusion.solvers.body_fit import POSES, BodyFitOptions, BodyFitter
 from tifusion.solvers.body_prior import np_limit_residual, pose_prior_arrays
 from tifusion.solvers.preprocess import PreprocessOptions, preprocess
 from tifusion.synth.scene import SynthOptions, generate
@@ -21,9 +21,11 @@ TOL_JAC = 3e-4          # float32 Jacobian rows vs float64 central differences, 
 TOL_RES = 2e-5          # float32 residuals vs the float64 twin, metres / radians
 FD_STEP = 1e-6
 JOINT_ERR_NO_KP = 0.05  # metres, mean over the model's joints (the issue's bound)
-JOINT_ERR_KP = 0.065    # metres, with keypoints, 160x120 (measured 5.5 cm): a regression guard only;
-                        # the keypoint term does not yet reach the issue's 3 cm (see the eval results)
+JOINT_ERR_KP = 0.05     # metres, with keypoints, 160x120 and the 6 test hypotheses (measured 4.5 cm,
+                        # was 5.5): the low resolution's guard; the 320x240 evaluation reaches the
+                        # issue's 3 cm on 15 of 20 frames (benchmarks/results/body_init_eval.md)
 SEG_IOU = 0.85
+POSE_AIM_DEG = 3.0      # degrees: a starting pose's bone against its table direction
 
 PRE = PreprocessOptions(border_px=4, bilateral_radius=2, foreground_far=4.5)
 FAST = BodyFitOptions(poses=("down", "a", "up"), headings_deg=(0.0, 180.0), rigid_iterations=3,
@@ -199,6 +201,55 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
         fd = (twin(xp) - twin(xm)) / (2 * FD_STEP)
         # rows whose limit switches on/off within the step are not differentiable there
         assert np.abs(J[:, ci] - fd).max() <= TOL_JAC * max(1.0, np.abs(fd).max()), c
+
+
+def test_rigid_columns_match_the_full_jacobian(scenes, fitter, model):
+    """The rigid stage forms the root-rotation and translation columns in the row kernel (no LBS
+    Jacobian pass): they must equal the full pass's columns at the same x, every row kind."""
+    seq, fr, _ = scenes["rest"]
+    f = _frame(seq, fr, with_mask=True)
+    fitter.prepare(f, use_mask=True, keypoints=fr.keypoints)
+    K, B = model.num_joints, model.num_betas
+    x = fitter.hypothesis_params("crossed", 30.0)
+    x[3: 3 * K] += np.random.default_rng(3).normal(0, 0.2, 3 * K - 3)
+    fitter.x_cur.from_numpy(x)
+    fitter.evaluate_current(0.05)
+    full = fitter.rows_numpy()
+    fitter._rigid = True
+    fitter._set_scales(0.05)
+    fitter._eval(fitter.x_cur, True, 0)
+    rigid = fitter.rows_numpy()
+    fitter._rigid = False
+    cols = [0, 1, 2] + list(range(3 * K + B, 3 * K + B + 3))
+    live = np.flatnonzero(full["wgt"] > 0)
+    assert np.abs(full["res"] - rigid["res"]).max() == 0.0
+    assert np.abs(full["jac"][live][:, cols]).max() > 0.1
+    assert np.abs(full["jac"][live][:, cols] - rigid["jac"][live][:, cols]).max() <= TOL_JAC
+
+
+def test_pose_templates_reach_their_targets_inside_the_limits(fitter, model):
+    """Every starting pose aims its named bones at the table's directions (float64 forward pass
+    of the twin) without leaving the joint-limit box: the prior does not fight a hypothesis."""
+    from tifusion.synth.motions import roles_for
+
+    roles = roles_for(model)
+    pr = fitter.prior
+    for name, spec in POSES.items():
+        th = fitter.pose_template(name)
+        assert np.abs(np_limit_residual(th.reshape(-1), pr["frames"], pr["lo"], pr["hi"],
+                                        pr["limited"])).max() == 0.0, name
+        o = np_lbs(model.data, np.zeros(model.num_betas), th.reshape(-1), np.zeros(3))
+        J = o["joints"]
+        for side, sx in (("left", 1.0), ("right", -1.0)):
+            for key, bones in (("arms", ("upper_arm", "forearm", "hand")),
+                               ("legs", ("upper_leg", "lower_leg", "foot"))):
+                if spec.get(key) is None:
+                    continue
+                for (a, b), target in zip(((bones[0], bones[1]), (bones[1], bones[2])), spec[key]):
+                    d = J[roles.joint(f"{side}_{b}")] - J[roles.joint(f"{side}_{a}")]
+                    t = np.asarray(target) * [sx, 1.0, 1.0]
+                    cos = d @ t / (np.linalg.norm(d) * np.linalg.norm(t))
+                    assert cos >= np.cos(np.radians(POSE_AIM_DEG)), (name, side, a, b, cos)
 
 
 def test_lm_lowers_the_objective(scenes, fitter):
