@@ -110,6 +110,13 @@ class BodyRefineOptions:
     a stricter gate flips more pairs per step, and each flip is a jump of E."""
     dropped_cost: float = 1.0
     """E of a body vertex without a pair (1 = the saturation of ψ; see the module docstring)."""
+    occlusion_margin: float = 0.03
+    """With ``visible_only`` and a frame given to the refiner: a camera-facing vertex whose pixel
+    in the frame's filtered depth holds a surface nearer than the vertex by more than this
+    (metres) is occluded (an arm in front of the torso) and out of E like a back-facing one; a
+    vertex over no depth at all still counts (it sticks out of the silhouette). Without it, on a
+    synthetic wave frame without clothes or noise, E at the true pose exceeded E at a pose 2 cm
+    (mean joint error) off: the self-occluded vertices, dropped at cost 1, pulled the body."""
     visible_only: bool = True
     """Only body vertices whose posed normal faces the camera (n · v < 0, camera at the origin of
     the live frame) enter E_data; the others are out of the sum, neither paired nor dropped.
@@ -136,7 +143,7 @@ class BodyRefineOptions:
                 raise ValueError(f"BodyRefineOptions.{name} must be an integer >= {lo}, not {v!r}")
         if self.k_nearest > K_NEIGHBOURS:
             raise ValueError(f"BodyRefineOptions.k_nearest must be at most {K_NEIGHBOURS}, not {self.k_nearest}")
-        for name in ("sigma", "pair_threshold", "lm_lambda"):
+        for name in ("sigma", "pair_threshold", "lm_lambda", "occlusion_margin"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"BodyRefineOptions.{name} must be finite and > 0, not {v!r}")
@@ -199,7 +206,8 @@ class BodyRefiner:
     ``on_body``, rows 0..count-1) are the live surface.
     """
 
-    def __init__(self, model_or_fields, surfels, options: BodyRefineOptions | None = None, joint_names=None):
+    def __init__(self, model_or_fields, surfels, options: BodyRefineOptions | None = None, joint_names=None,
+                 frame=None):
         body = getattr(model_or_fields, "fields", model_or_fields)
         if joint_names is None and hasattr(model_or_fields, "joint_names"):
             joint_names = list(model_or_fields.joint_names)
@@ -212,6 +220,10 @@ class BodyRefiner:
                 raise TypeError(f"BodyRefiner: surfels must be a Surfels container, not {type(surfels).__name__}")
         self.body = body
         self.surfels = surfels
+        #: the preprocessed ``Frame`` whose filtered depth decides occlusion (``occlusion_margin``),
+        #: or None (no occlusion test).
+        self.frame = frame
+        self._has_frame = frame is not None
         self.options = (options or BodyRefineOptions()).validate()
         self.K, self.B, self.N = int(body.num_joints), int(body.num_betas), int(body.num_vertices)
         self.U = 3 * self.K + self.B + 3
@@ -295,7 +307,7 @@ class BodyRefiner:
         #: E: the one read per call.
         self.packed = ti.field(ti.f64, shape=U + self.max_iterations + 6)
         #: 0-D vec4 f32: (σ m, normal agreement, dropped cost, k) read by the row kernel.
-        self.params = ti.Vector.field(4, ti.f32, shape=())
+        self.params = ti.Vector.field(5, ti.f32, shape=())
         self._count = 0
 
     # =========================================================================== host side
@@ -347,7 +359,8 @@ class BodyRefiner:
         reg[act == 0] = 0.0
         self.reg_w.from_numpy(reg)
         self.active.from_numpy(act)
-        self.params[None] = [float(o.sigma), float(o.normal_agreement), float(o.dropped_cost), float(o.k_nearest)]
+        self.params[None] = [float(o.sigma), float(o.normal_agreement), float(o.dropped_cost), float(o.k_nearest),
+                             float(o.occlusion_margin)]
         self.knn.options = self._knn_options()
         self._kernel_stage_surfels(self.surfels, n)
         self.knn.build(self.surfel_pos, n)
@@ -533,6 +546,17 @@ class BodyRefiner:
                 if body.normals[i].dot(v) >= 0.0:     # faces away from the camera: not in E
                     ok = 0
                     hidden = 1
+                if ti.static(self._has_frame):
+                    F = self.frame
+                    if hidden == 0 and v[2] > 1e-3:   # occluded: a nearer surface over its pixel
+                        kk = F.intrinsics[None]
+                        jj = ti.cast(ti.floor(kk[0] * v[0] / v[2] + kk[2] + 0.5), ti.i32)
+                        ii = ti.cast(ti.floor(kk[1] * v[1] / v[2] + kk[3] + 0.5), ti.i32)
+                        if ii >= 0 and ii < F.height and jj >= 0 and jj < F.width:
+                            z = F.depth[ii, jj]
+                            if z > 0.0 and z < v[2] - prm[4]:
+                                ok = 0
+                                hidden = 1
             if ok == 1:
                 # inverse-distance weights of the on-body surfels among the k nearest
                 wt = ti.Vector([0.0] * K_NEIGHBOURS)

@@ -303,6 +303,33 @@ def test_visible_only_drops_the_vertices_facing_away(model, surfels, small_probl
     assert lv["energy"] < lin["energy"]
 
 
+def test_occlusion_gate_uses_the_frame_depth(model, surfels, small_problem):
+    """With a frame: a surface nearer than every vertex by more than ``occlusion_margin`` hides
+    the whole body (no row, no pair, no energy); an empty depth map hides nothing (the rows of
+    ``visible_only`` alone)."""
+    from tifusion.fields.frame import Frame
+    from tifusion.io.frames import Intrinsics
+
+    sp = small_problem
+    intr = Intrinsics(width=160, height=120, fx=100.0, fy=100.0, cx=79.5, cy=59.5, depth_scale=1000.0,
+                      depth_min=0.1, depth_max=10.0, fps=30.0)
+    frame = Frame(120, 160, intrinsics=intr)
+    occ = BodyRefiner(model, surfels, BodyRefineOptions(iterations=1, visible_only=True), frame=frame)
+    plain = BodyRefiner(model, surfels, BodyRefineOptions(iterations=1, visible_only=True))
+    b, p, t = _split(model, sp["x"])
+    bp, pp, tp = _split(model, sp["x_prev"])
+    n = len(sp["pos"])
+    z_near = float(sp["out"]["vertices"][:, 2].min()) - 2.0 * BodyRefineOptions().occlusion_margin
+    frame.depth.from_numpy(np.full((120, 160), z_near, np.float32))
+    hidden = occ.linearize(b, p, t, bp, pp, tp, surfel_count=n)
+    assert not hidden["paired"].any() and np.all(hidden["row_e"] == 0.0)
+    frame.depth.from_numpy(np.zeros((120, 160), np.float32))
+    open_ = occ.linearize(b, p, t, bp, pp, tp, surfel_count=n)
+    ref = plain.linearize(b, p, t, bp, pp, tp, surfel_count=n)
+    assert np.array_equal(open_["paired"], ref["paired"]) and open_["paired"].sum() > 1000
+    assert np.abs(open_["row_e"] - ref["row_e"]).max() <= TOL_F32
+
+
 def test_jacobian_rows_match_finite_differences(model, small_problem):
     sp, lin, opt = small_problem, small_problem["lin"], small_problem["opt"]
     rows = (lin["nn_idx"] == sp["idx"]).all(1) & (sp["margin"] > TOL_GATE) & sp["paired"]

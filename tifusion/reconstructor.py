@@ -121,7 +121,8 @@ class Reconstructor:
         e = self.engine
         self._fitter = BodyFitter(self.model, e.frame.height, e.frame.width,
                                   self._fit_options or BodyFitOptions())
-        self._refiner = BodyRefiner(self.model, e.surfels, self._refine_options or BodyRefineOptions())
+        self._refiner = BodyRefiner(self.model, e.surfels, self._refine_options or BodyRefineOptions(),
+                                    frame=e.frame)
         self._binder = BodyBinder(e.surfels, self.model.fields, e.builder,
                                   self._binding_options or BodyBindingOptions())
 
