@@ -60,6 +60,13 @@ class DeformationGraph:
     call can process (see ``tifusion.solvers.graph_build``).
     """
 
+    @staticmethod
+    def reserve(copies: int = 1, voxel_cells_per_axis: int = 512, voxel_block_size: int = 8) -> None:
+        """Create the sparse sampling voxels of ``copies`` graphs now, while SNode ids are low,
+        for graphs constructed later with the same layout (see ``tifusion.fields.sparse``)."""
+        sparse.reserve(VOXEL_MEMBERS, int(voxel_cells_per_axis) // int(voxel_block_size),
+                       int(voxel_block_size), copies)
+
     def __init__(self, capacity: int = NODE_CAPACITY, node_radius: float = NODE_RADIUS_M,
                  voxel_cells_per_axis: int = 512, voxel_block_size: int = 8, cell_capacity: int = 65536):
         _require_taichi()

@@ -20,6 +20,11 @@ TOL_LBS = 1e-5      # posed vertices against the float64 numpy LBS, metres (the 
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
 
+# Sparse grids reserved at the start of every module's runtime (default layouts): enough for
+# the modules that build an engine per test (each takes one voxel grid and one or more point grids).
+SPARSE_POOL_HASH = 24
+SPARSE_POOL_VOXEL = 12
+
 
 def pytest_addoption(parser):
     parser.addoption("--arch", action="store", default="cpu", choices=["cpu", "cuda", "auto"],
@@ -31,6 +36,13 @@ def taichi_runtime(request):
     """Start Taichi for the module's tests, reset it afterwards."""
     arch = request.config.getoption("--arch")
     tifusion.init(arch=arch, debug=False)
+    # A module builds many containers in one runtime: their sparse grids are created first,
+    # while SNode ids are low (tifusion.fields.sparse; past id 1024 the runtime is corrupted).
+    from tifusion.fields.graph import DeformationGraph
+    from tifusion.fields.hashgrid import PointHashGrid
+
+    PointHashGrid.reserve(SPARSE_POOL_HASH)
+    DeformationGraph.reserve(SPARSE_POOL_VOXEL)
     yield arch
     ti.reset()
 
