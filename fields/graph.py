@@ -67,6 +67,11 @@ class DeformationGraph:
         sparse.reserve(VOXEL_MEMBERS, int(voxel_cells_per_axis) // int(voxel_block_size),
                        int(voxel_block_size), copies)
 
+    def release_sparse(self) -> None:
+        """Hand the sampling voxels back to ``tifusion.fields.sparse`` for a later graph; node
+        sampling on this graph must not run afterwards."""
+        sparse.release(self._sparse)
+
     def __init__(self, capacity: int = NODE_CAPACITY, node_radius: float = NODE_RADIUS_M,
                  voxel_cells_per_axis: int = 512, voxel_block_size: int = 8, cell_capacity: int = 65536):
         _require_taichi()
@@ -117,6 +122,7 @@ class DeformationGraph:
         # voxel_state i32, VOXEL_UNDECIDED / _ACCEPTED / _REJECTED.
         # A tree of its own with low SNode ids (tifusion.fields.sparse).
         grid = sparse.cells(VOXEL_MEMBERS, nv // b, b)
+        self._sparse = grid
         self.voxel_key = grid["voxel_key"]
         self.voxel_src = grid["voxel_src"]
         self.voxel_state = grid["voxel_state"]

@@ -109,6 +109,11 @@ class PointHashGrid:
         constructed later with the same layout (see ``tifusion.fields.sparse``)."""
         sparse.reserve(CELL_MEMBERS, int(cells_per_axis) // int(block_size), int(block_size), copies)
 
+    def release(self) -> None:
+        """Hand the sparse cells back to ``tifusion.fields.sparse`` for a later grid; this grid
+        must not be used afterwards."""
+        sparse.release(self._sparse)
+
     def __init__(self, capacity: int, cells_per_axis: int = 256, block_size: int = 8):
         _require_taichi()
         if capacity < 1:
@@ -127,6 +132,7 @@ class PointHashGrid:
         # sorted_index / sorted_position. Both 0 (and inactive) for empty cells.
         # A tree of its own with low SNode ids (tifusion.fields.sparse; PointHashGrid.reserve).
         grid = sparse.cells(CELL_MEMBERS, self.cells_per_axis // self.block_size, self.block_size)
+        self._sparse = grid
         self.cell_count = grid["cell_count"]
         self.cell_start = grid["cell_start"]
         self.block_snode = grid.block_snode

@@ -36,11 +36,12 @@ class SparseCells:
     cell (``ti.field`` or ``ti.Vector.field``); ``ids``: the tree's SNode ids.
     """
 
-    def __init__(self, block_snode, cell_snode, fields, ids):
+    def __init__(self, block_snode, cell_snode, fields, ids, key=None):
         self.block_snode = block_snode
         self.cell_snode = cell_snode
         self.fields = fields
         self.ids = ids
+        self.key = key
 
     def __getitem__(self, name):
         return self.fields[name]
@@ -93,7 +94,7 @@ def _build(members, blocks, block) -> SparseCells:
     fb.finalize()
     if max(ids) >= MAX_SNODE_ID:       # the prediction above failed: say so rather than corrupt
         raise RuntimeError(f"sparse grid ({', '.join(fields)}) got SNode id {max(ids)} >= {MAX_SNODE_ID}")
-    return SparseCells(block_snode, cell_snode, fields, ids)
+    return SparseCells(block_snode, cell_snode, fields, ids, _key(members, blocks, block))
 
 
 def reserve(members, blocks: int, block: int, copies: int = 1) -> None:
@@ -119,3 +120,11 @@ def cells(members, blocks: int, block: int) -> SparseCells:
 def reserved(members, blocks: int, block: int) -> int:
     """Grids of this layout reserved and not yet taken."""
     return len(_free_lists().get(_key(members, blocks, block), []))
+
+
+def release(grid: SparseCells) -> None:
+    """Hand a grid back for a later ``cells`` call with its layout (its owner must not use it
+    again; the next owner finds it as it was left: every user clears it before each build)."""
+    free = _free_lists().setdefault(grid.key, [])
+    if all(g is not grid for g in free):
+        free.append(grid)

@@ -8,6 +8,15 @@ from tifusion.fields import sparse
 from tifusion.fields.hashgrid import CELL_MEMBERS, PointHashGrid
 
 LAYOUT = (("a", ti.i32, 1), ("b", ti.f32, 3))
+RELEASE_LAYOUT = (("z", ti.i32, 1),)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def early_grids(taichi_runtime):
+    """Grids the release test takes, created before any test of the module pushes the SNode ids
+    past the limit."""
+    sparse.reserve(RELEASE_LAYOUT, 2, 2)
+    PointHashGrid.reserve(1, cells_per_axis=16, block_size=4)
 
 
 def _many_snodes():
@@ -64,3 +73,22 @@ def test_grid_past_the_limit_is_refused_and_a_reserved_one_is_used():
     assert int(grid.count[None]) == 16
     with pytest.raises(RuntimeError, match="reserve"):
         PointHashGrid(16, cells_per_axis=64, block_size=8)    # none left: refused, not corrupted
+
+
+def test_released_grid_serves_the_next_request():
+    """``release`` hands a grid back: the next request of its layout gets that very grid, and a
+    point grid built on it bins its points as a fresh one does."""
+    layout = RELEASE_LAYOUT
+    g = sparse.cells(layout, 2, 2)
+    sparse.release(g)
+    sparse.release(g)                                        # twice: still one entry
+    assert sparse.reserved(layout, 2, 2) == 1 and sparse.cells(layout, 2, 2) is g
+    pts = ti.Vector.field(3, ti.f32, shape=32)
+    pts.from_numpy(np.random.default_rng(1).uniform(0, 1, (32, 3)).astype(np.float32))
+    first = PointHashGrid(32, cells_per_axis=16, block_size=4)
+    first.build(pts, 32, 0.2)
+    first.release()
+    second = PointHashGrid(32, cells_per_axis=16, block_size=4)
+    assert second.cell_count is first.cell_count
+    second.build(pts, 20, 0.2)
+    assert int(second.count[None]) == 20 and int(second.n_cells[None]) > 0

@@ -211,6 +211,7 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         root.setLevel(logging.INFO)
     t_start = time.perf_counter()
     renderer = None
+    engine = None
     try:
         chosen = _ensure_runtime(arch)
         log.info("sequence %s (%s layout, %d frames), arch %s", seq.path, seq.layout, len(seq), chosen)
@@ -322,6 +323,8 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
                  summary["surfels"], summary["nodes"])
         return summary
     finally:
+        if engine is not None:
+            engine.release()            # its sparse grids serve the next run in this runtime
         if renderer is not None:
             renderer.close()            # an interrupted run drops its unfinished live.mp4
         root.removeHandler(handler)

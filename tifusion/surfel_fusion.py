@@ -301,6 +301,8 @@ class SurfelFusion:
         """
         from tifusion.solvers.preprocess import preprocess
 
+        if getattr(self, "_released", False):
+            raise RuntimeError("SurfelFusion.process: this engine was released (release())")
         if not self._built:
             if self.intrinsics is None:
                 raise ValueError("SurfelFusion: intrinsics are needed (pass them to the constructor)")
@@ -465,6 +467,17 @@ class SurfelFusion:
             if callback is not None:
                 callback(self, info)
         return self.timings
+
+    def release(self) -> None:
+        """Hand this engine's sparse grids (graph sampling voxels, the node index) back for a
+        later engine in the same Taichi runtime (``tifusion.fields.sparse``: sparse grids must
+        have low SNode ids, so a runtime can only create a few engines' worth). The engine must
+        not process frames afterwards; its fields stay readable."""
+        if self._built:
+            self.graph.release_sparse()
+            self.builder.knn.grid.release()
+            self._built = False
+            self._released = True
 
     def live_surfels(self) -> dict:
         """numpy copies of the live surfels: position (n, 3), normal (n, 3), confidence, radius."""
