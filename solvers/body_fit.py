@@ -76,6 +76,7 @@ from scipy.spatial.transform import Rotation
 from tifusion.fields.frame import PIXEL_SURFEL
 
 from .body_prior import pose_prior_arrays
+from .dense_cholesky import ti_masked_cholesky_solve
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions
 from .lbs import lbs_forward, lbs_jacobian
@@ -932,46 +933,7 @@ class BodyFitter:
         U = ti.static(self.U)
         for _ in range(1):
             lam = self.lam[None]
-            ok = 1
-            for a in range(U):
-                for b in range(U):
-                    m = self.A[a, b]
-                    if self.active[a] == 0 or self.active[b] == 0:
-                        m = 0.0
-                        if a == b:
-                            m = 1.0
-                    elif a == b:
-                        m = m + lam * m + 1e-12
-                    self.L[a, b] = m
-            for j in range(U):
-                if ok == 1:
-                    s = self.L[j, j]
-                    for k in range(j):
-                        s -= self.L[j, k] * self.L[j, k]
-                    if s <= 1e-30:
-                        ok = 0
-                    else:
-                        d = ti.sqrt(s)
-                        self.L[j, j] = d
-                        for i in range(j + 1, U):
-                            t = self.L[i, j]
-                            for k in range(j):
-                                t -= self.L[i, k] * self.L[j, k]
-                            self.L[i, j] = t / d
-            if ok == 1:
-                for i in range(U):       # forward: L y = −g
-                    t = -self.g[i]
-                    if self.active[i] == 0:
-                        t = 0.0
-                    for k in range(i):
-                        t -= self.L[i, k] * self.delta[k]
-                    self.delta[i] = t / self.L[i, i]
-                for ii in range(U):      # backward: Lᵀ δ = y
-                    i = U - 1 - ii
-                    t = self.delta[i]
-                    for k in range(i + 1, U):
-                        t -= self.L[k, i] * self.delta[k]
-                    self.delta[i] = t / self.L[i, i]
+            ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam, 0.0, 1e-12)
             for i in range(U):
                 step = ti.cast(0.0, ti.f64)
                 if ok == 1 and self.active[i] != 0:

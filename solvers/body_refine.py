@@ -60,6 +60,7 @@ import math
 import numpy as np
 import taichi as ti
 
+from .dense_cholesky import ti_masked_cholesky_solve
 from .knn import K_NEIGHBOURS, BodyKNN, KNNOptions, KNNOutputs
 from .lbs import lbs_forward, lbs_jacobian
 
@@ -722,49 +723,8 @@ class BodyRefiner:
                 self.e_hist[0] = self.e_cur[None]
                 self.pairs_initial[None] = self.pairs_cur[None]
             lam = self.lam[None]
-            for a in range(U):
-                for b in range(U):
-                    m = self.A[a, b]
-                    if self.active[a] == 0 or self.active[b] == 0:
-                        m = 0.0
-                        if a == b:
-                            m = 1.0
-                    elif a == b:
-                        m = m + lam * (m + _DIAG_FLOOR)
-                    self.L[a, b] = m
-            ok = 1
-            for j in range(U):
-                if ok == 1:
-                    s = self.L[j, j]
-                    for k in range(j):
-                        s -= self.L[j, k] * self.L[j, k]
-                    if s <= 1e-30 or s != s:
-                        ok = 0
-                    else:
-                        d = ti.sqrt(s)
-                        self.L[j, j] = d
-                        for i in range(j + 1, U):
-                            t = self.L[i, j]
-                            for k in range(j):
-                                t -= self.L[i, k] * self.L[j, k]
-                            self.L[i, j] = t / d
-            if ok == 1:
-                for i in range(U):       # L y = −g
-                    t = -self.g[i]
-                    if self.active[i] == 0:
-                        t = 0.0
-                    for k in range(i):
-                        t -= self.L[i, k] * self.delta[k]
-                    self.delta[i] = t / self.L[i, i]
-                for ii in range(U):      # Lᵀ δ = y
-                    i = U - 1 - ii
-                    t = self.delta[i]
-                    for k in range(i + 1, U):
-                        t -= self.L[k, i] * self.delta[k]
-                    self.delta[i] = t / self.L[i, i]
-            else:
-                for i in range(U):
-                    self.delta[i] = 0.0
+            ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam,
+                                          _DIAG_FLOOR, 0.0)
             self.solve_ok[None] = ok
             self.taken[None] = -1
 

@@ -1,0 +1,61 @@
+"""The body solvers' damped dense Cholesky step against its float64 numpy twin."""
+
+import numpy as np
+import pytest
+import taichi as ti
+
+from tifusion.solvers.dense_cholesky import np_masked_cholesky_solve, ti_masked_cholesky_solve
+
+TOL_F64 = 1e-9
+U = 24
+
+
+@ti.data_oriented
+class _Rig:
+    def __init__(self):
+        self.A = ti.field(ti.f64, shape=(U, U))
+        self.g = ti.field(ti.f64, shape=U)
+        self.L = ti.field(ti.f64, shape=(U, U))
+        self.delta = ti.field(ti.f64, shape=U)
+        self.active = ti.field(ti.i32, shape=U)
+        self.ok = ti.field(ti.i32, shape=())
+
+    @ti.kernel
+    def solve(self, lam: ti.f64, floor: ti.f64, eps: ti.f64):
+        for _ in range(1):
+            self.ok[None] = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U,
+                                                     lam, floor, eps)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return _Rig()
+
+
+@pytest.mark.parametrize("lam, floor, eps", [(0.0, 0.0, 0.0), (1e-3, 0.0, 1e-12), (0.3, 1e-4, 0.0)])
+def test_matches_numpy_with_held_unknowns(rig, lam, floor, eps):
+    rng = np.random.default_rng(5)
+    J = rng.normal(size=(3 * U, U))
+    A = J.T @ J
+    g = rng.normal(size=U)
+    active = (rng.random(U) > 0.25).astype(np.int32)
+    rig.A.from_numpy(A)
+    rig.g.from_numpy(g)
+    rig.active.from_numpy(active)
+    rig.solve(lam, floor, eps)
+    ref, ok = np_masked_cholesky_solve(A, g, active, lam, floor, eps)
+    d = rig.delta.to_numpy()
+    assert ok == 1 and rig.ok[None] == 1
+    assert np.abs(d - ref).max() <= TOL_F64 * np.abs(ref).max()
+    assert np.all(d[active == 0] == 0.0)
+
+
+def test_indefinite_system_is_refused(rig):
+    A = np.eye(U)
+    A[3, 3] = -1.0
+    rig.A.from_numpy(A)
+    rig.g.from_numpy(np.ones(U))
+    rig.active.from_numpy(np.ones(U, np.int32))
+    rig.solve(0.0, 0.0, 0.0)
+    assert rig.ok[None] == 0 and np.all(rig.delta.to_numpy() == 0.0)
+    assert np_masked_cholesky_solve(A, np.ones(U), np.ones(U), 0.0, 0.0, 0.0)[1] == 0
