@@ -79,7 +79,7 @@ from .body_prior import pose_prior_arrays
 from .dense_cholesky import ti_masked_cholesky_solve
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions
-from .lbs import lbs_forward, lbs_jacobian
+from .lbs import lbs_forward, lbs_jacobian, params_from_vector
 from .person_segmentation import PersonSegmenter, SegmentationOptions
 
 #: Starting poses of the hypotheses, in the body's frame (+x the body's left, +y up, +z its
@@ -579,7 +579,7 @@ class BodyFitter:
                              1.0 if self.has_keypoints else 0.0]
 
     def _eval(self, x_field, with_jac: bool, target: int):
-        self._kernel_set_params(self.body, x_field)
+        params_from_vector(self.body, x_field)
         lbs_forward(self.body)
         if with_jac and not self._rigid:
             lbs_jacobian(self.body)
@@ -695,17 +695,6 @@ class BodyFitter:
                 acc += self._lane_v[lane]
             m = ti.max(acc[3], 1.0)
             self.stats[None] = ti.Vector([acc[0] / m, acc[1] / m, acc[2] / m, acc[3]], dt=ti.f32)
-
-    @ti.kernel
-    def _kernel_set_params(self, body: ti.template(), x: ti.template()):
-        K = ti.static(self.K)
-        B = ti.static(self.B)
-        for j in range(K):
-            body.pose[j] = ti.Vector([x[3 * j], x[3 * j + 1], x[3 * j + 2]], dt=ti.f32)
-        for b in range(B):
-            body.betas[b] = ti.cast(x[3 * K + b], ti.f32)
-        for _ in range(1):
-            body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
 
     @ti.func
     def _func_gm(self, r, sigma):

@@ -62,7 +62,7 @@ import taichi as ti
 
 from .dense_cholesky import ti_masked_cholesky_solve
 from .knn import K_NEIGHBOURS, BodyKNN, KNNOptions, KNNOutputs
-from .lbs import lbs_forward, lbs_jacobian
+from .lbs import lbs_forward, lbs_jacobian, params_from_vector
 
 #: Regulariser of the inverse-squared-distance interpolation weights, m²: (1 mm)². Surfels are
 #: a few mm apart, so this rounds the weights' peaks at the surfel centres without flattening
@@ -449,7 +449,7 @@ class BodyRefiner:
                                 pairs_initial=int(tail[3]))
 
     def _eval(self, x_field, with_jac: bool, target: int) -> None:
-        self._kernel_set_params(self.body, x_field)
+        params_from_vector(self.body, x_field)
         lbs_forward(self.body)
         if with_jac:
             lbs_jacobian(self.body)
@@ -505,17 +505,6 @@ class BodyRefiner:
     def _kernel_copy(self, src: ti.template(), dst: ti.template()):
         for i in src:
             dst[i] = src[i]
-
-    @ti.kernel
-    def _kernel_set_params(self, body: ti.template(), x: ti.template()):
-        K = ti.static(self.K)
-        B = ti.static(self.B)
-        for j in range(K):
-            body.pose[j] = ti.Vector([x[3 * j], x[3 * j + 1], x[3 * j + 2]], dt=ti.f32)
-        for b in range(B):
-            body.betas[b] = ti.cast(x[3 * K + b], ti.f32)
-        for _ in range(1):
-            body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
 
     @ti.kernel
     def _kernel_rows(self, body: ti.template(), surfels: ti.template(), with_jac: ti.i32, target: ti.i32):

@@ -170,3 +170,21 @@ def lbs_forward(body) -> None:
 def lbs_jacobian(body) -> None:
     """Fill ``body.jac_*`` at the parameters of the last ``lbs_forward`` (call it first)."""
     _kernel_lbs_jacobian(body)
+
+
+@ti.kernel
+def _kernel_params_from_vector(body: ti.template(), x: ti.template()):
+    K = ti.static(body.num_joints)
+    B = ti.static(body.num_betas)
+    for j in range(K):
+        body.pose[j] = ti.Vector([x[3 * j], x[3 * j + 1], x[3 * j + 2]], dt=ti.f32)
+    for b in range(B):
+        body.betas[b] = ti.cast(x[3 * K + b], ti.f32)
+    for _ in range(1):
+        body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
+
+
+def params_from_vector(body, x) -> None:
+    """Set θ, β and t of ``body`` from the stacked unknowns of the body solvers: ``x`` a
+    (3K + B + 3,) field (θ axis-angle radians root first, then β, then t metres). One launch."""
+    _kernel_params_from_vector(body, x)

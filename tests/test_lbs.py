@@ -149,3 +149,19 @@ def test_jacobians_builtin_subset(builtin_smpl):
         d = (np_lbs(data, bp, pose, trans)["vertices"] - np_lbs(data, bm, pose, trans)["vertices"]) / (2 * h)
         assert np.abs(jac["betas"][:, :, b] - d).max() <= TOL_JAC * max(1.0, np.abs(d).max())
         assert np.abs(d).max() > 1e-3
+
+
+def test_params_from_vector_unpacks_the_solver_layout(random_smpl):
+    """The body solvers' stacked unknowns (θ (3K), β (B), t (3)) land in the body's fields."""
+    from tifusion.solvers.lbs import params_from_vector
+
+    f = random_smpl.fields
+    K, B = random_smpl.num_joints, random_smpl.num_betas
+    x_np = np.random.default_rng(3).normal(size=3 * K + B + 3)
+    x = ti.field(ti.f64, shape=len(x_np))
+    x.from_numpy(x_np)
+    params_from_vector(f, x)
+    st = f.to_numpy()
+    assert np.abs(st["pose"].reshape(-1) - x_np[:3 * K]).max() <= TOL_F32
+    assert np.abs(st["betas"][:B] - x_np[3 * K:3 * K + B]).max() <= TOL_F32
+    assert np.abs(st["trans"] - x_np[3 * K + B:]).max() <= TOL_F32
