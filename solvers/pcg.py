@@ -1069,12 +1069,11 @@ class PCGSolver:
         """Serial: the counters of iteration m − 1 (now complete) and whether iteration m runs
         (returned, 0/1). Reads row (m − 1) mod 3 only."""
         a = (m - 1) % 3
-        go = 0
+        go = self._func_cg2_go(m, tol2, check_every)
         alive = self.cg2[a, _C_ALIVE] != 0
         if alive and self.cg2[a, _C_BROKE] != 0:
             self.status[None] |= _STATUS_BREAKDOWN
         elif alive:
-            go = 1
             if m >= 2:
                 rr = self.cg2[a, _C_RR]
                 self.iterations[None] = m - 1
@@ -1083,9 +1082,8 @@ class PCGSolver:
                 self.residual[None] = ti.sqrt(rr / self.bb[None])
                 if m - 1 < self.history_capacity:
                     self.history[m - 1] = self.residual[None]
-                if (m - 1) % check_every == 0 and rr <= ti.cast(tol2, self.dtype) * self.bb[None]:
-                    self.converged[None] = 1
-                    go = 0
+            if go == 0:                  # alive, not broken, stopped: the convergence test passed
+                self.converged[None] = 1
         return go
 
     @ti.func
