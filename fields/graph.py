@@ -62,8 +62,9 @@ class DeformationGraph:
 
     @staticmethod
     def reserve(copies: int = 1, voxel_cells_per_axis: int = 512, voxel_block_size: int = 8) -> None:
-        """Create the sparse sampling voxels of ``copies`` graphs now, while SNode ids are low,
-        for graphs constructed later with the same layout (see ``tifusion.fields.sparse``)."""
+        """Have the sparse sampling voxels of ``copies`` graphs ready (created now, while SNode
+        ids are low, as far as free ones are missing) for graphs constructed later with the same
+        layout (see ``tifusion.fields.sparse.reserve``)."""
         sparse.reserve(VOXEL_MEMBERS, int(voxel_cells_per_axis) // int(voxel_block_size),
                        int(voxel_block_size), copies)
 

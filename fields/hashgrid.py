@@ -105,8 +105,9 @@ class PointHashGrid:
 
     @staticmethod
     def reserve(copies: int = 1, cells_per_axis: int = 256, block_size: int = 8) -> None:
-        """Create the sparse cells of ``copies`` grids now, while SNode ids are low, for grids
-        constructed later with the same layout (see ``tifusion.fields.sparse``)."""
+        """Have the sparse cells of ``copies`` grids ready (created now, while SNode ids are low,
+        as far as free ones are missing) for grids constructed later with the same layout (see
+        ``tifusion.fields.sparse.reserve``)."""
         sparse.reserve(CELL_MEMBERS, int(cells_per_axis) // int(block_size), int(block_size), copies)
 
     def release(self) -> None:

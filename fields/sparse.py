@@ -98,13 +98,15 @@ def _build(members, blocks, block) -> SparseCells:
 
 
 def reserve(members, blocks: int, block: int, copies: int = 1) -> None:
-    """Create ``copies`` grids of this layout now, for later ``cells`` calls to take.
+    """Have ``copies`` grids of this layout ready for later ``cells`` calls: as many are created
+    now as are missing from those already free (reserved or released), so a second owner of
+    the same grids (a new engine after ``release``) creates none.
 
     ``members``: sequence of (name, dtype, components) placed in every cell; ``blocks``: pointer
     blocks per axis; ``block``: cells per block per axis.
     """
     free = _free_lists().setdefault(_key(members, blocks, block), [])
-    for _ in range(int(copies)):
+    for _ in range(int(copies) - len(free)):
         free.append(_build(members, blocks, block))
 
 

@@ -160,6 +160,17 @@ class BodyFitOptions:
     """Fewer person points than this is an error (no person in the frame)."""
     pelvis_behind: float = 0.08
     """Hypotheses put the pelvis this far behind the points' centroid along the ray, metres."""
+    track_iterations: int = 8
+    """LM iterations of ``track`` (a frame warm-started from the previous frame's body)."""
+    track_sigma_start: float = 0.03
+    """Geman–McClure scale of ``track``'s first iteration, metres; it falls geometrically to
+    ``sigma_end`` over the iterations (a limb that moved a few centimetres is still pulled in)."""
+    w_track_temporal: float = 3e-4
+    """Weight of ``track``'s temporal rows θ_j − θ_j(previous frame) per non-root joint, m² per
+    rad² (they take the place of the small-rotation rows): a limb the camera stops seeing stays
+    where it was instead of following stray points."""
+    track_shape: bool = False
+    """``track`` moves β too; off: β is held within a frame (it is refined after fusion)."""
 
     def validate(self) -> "BodyFitOptions":
         if not self.poses or any(a not in POSES for a in self.poses):
@@ -168,17 +179,19 @@ class BodyFitOptions:
         if not self.headings_deg or not all(math.isfinite(float(h)) for h in self.headings_deg):
             raise ValueError(f"BodyFitOptions.headings_deg must be finite degrees, not {self.headings_deg!r}")
         for name, lo in (("rigid_iterations", 0), ("coarse_iterations", 0), ("fine_iterations", 0),
+                         ("track_iterations", 1),
                          ("keep_best", 1), ("data_stride_px", 1), ("max_points", 1), ("min_points", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < lo:
                 raise ValueError(f"BodyFitOptions.{name} must be an integer >= {lo}, not {v!r}")
         for name in ("sigma_start", "sigma_mid", "sigma_end", "keypoint_sigma_px", "lm_lambda",
-                     "body_sample_spacing"):
+                     "body_sample_spacing", "track_sigma_start"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"BodyFitOptions.{name} must be finite and > 0, not {v!r}")
         for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_keypoints_fine", "w_joint_limit",
-                     "w_small_rotation", "w_shape", "keypoint_min_confidence", "pelvis_behind"):
+                     "w_small_rotation", "w_shape", "keypoint_min_confidence", "pelvis_behind",
+                     "w_track_temporal"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"BodyFitOptions.{name} must be finite and >= 0, not {v!r}")
@@ -187,6 +200,10 @@ class BodyFitOptions:
     def hypotheses(self) -> list:
         """[(pose, heading degrees), ...] in the order they run."""
         return [(a, float(h)) for a in self.poses for h in self.headings_deg]
+
+
+#: The hypothesis key of a warm start (``fit(start=...)``, ``track``).
+PREVIOUS = ("previous", 0.0)
 
 
 @dataclasses.dataclass
@@ -323,6 +340,7 @@ class BodyFitter:
         self.prior_mean[0] = 0.0
         self.rot_mean = ti.Vector.field(3, ti.f32, shape=k)
         self.rot_mean.from_numpy(self.prior_mean.astype(np.float32))
+        self._w_rot = self.options.w_small_rotation
         #: (25,) i32: BODY_25 point → joint / template vertex (−1 none).
         self.kp_joint = ti.field(ti.i32, shape=25)
         self.kp_vertex = ti.field(ti.i32, shape=25)
@@ -540,12 +558,13 @@ class BodyFitter:
             return [end]
         return list(np.geomspace(start, end, n))
 
-    def run_stage(self, x0, iterations: int, sigmas, rigid: bool = False, keypoint_weight=None) -> tuple:
+    def run_stage(self, x0, iterations: int, sigmas, rigid: bool = False, keypoint_weight=None,
+                  hold_shape: bool = False) -> tuple:
         """Run LM from x0 (None: continue from x_cur); returns (x (U,), E, accepted steps) — one read.
 
         ``rigid``: only the root rotation and translation move (their Jacobian columns are
         formed in the row kernel, no LBS Jacobian pass); ``keypoint_weight``: the keypoint
-        term's weight in this stage (None: ``w_keypoints``)."""
+        term's weight in this stage (None: ``w_keypoints``); ``hold_shape``: β stays at x0's."""
         K, B = self.K, self.B
         self._rigid = bool(rigid)
         self._w_kp = self.options.w_keypoints if keypoint_weight is None else float(keypoint_weight)
@@ -558,6 +577,8 @@ class BodyFitter:
             locked = np.flatnonzero(self.prior["locked"])
             for j in locked:
                 act[3 * j: 3 * j + 3] = 0
+            if hold_shape:
+                act[3 * K: 3 * K + B] = 0
         self.active.from_numpy(act)
         if x0 is not None:
             self.x_cur.from_numpy(np.asarray(x0, np.float64))
@@ -592,7 +613,7 @@ class BodyFitter:
         self._kernel_rows(self.body, self._frame, self.knn_out.indices, self.num_points,
                           o.w_data_to_body / max(self.num_points, 1), o.w_body_to_data / self.V,
                           self._w_kp / 25.0, o.keypoint_min_confidence, o.w_joint_limit,
-                          o.w_small_rotation, o.w_shape, int(with_jac), int(self._rigid), target)
+                          self._w_rot, o.w_shape, int(with_jac), int(self._rigid), target)
 
     def evaluate_current(self, sigma):
         """E(x_cur) at σ into e_cur (rows and the full Jacobian at x_cur left in the scratch)."""
@@ -609,8 +630,11 @@ class BodyFitter:
         self._eval(self.x_trial, False, 1)
         self._kernel_accept()
 
-    def fit(self, frame, keypoints=None, use_mask=None) -> BodyFitResult:
-        """Fit the body to a preprocessed ``frame``; ``keypoints`` (25, 3) BODY_25 pixels or None."""
+    def fit(self, frame, keypoints=None, use_mask=None, start=None) -> BodyFitResult:
+        """Fit the body to a preprocessed ``frame``; ``keypoints`` (25, 3) BODY_25 pixels or None.
+
+        ``start``: an extra hypothesis x (U,) = (θ, β, t), e.g. the last well-tracked body
+        (a reinitialisation warm-started from it); it runs first, as ``("previous", 0.0)``."""
         o = self.options
         self._frame = frame
         self.prepare(frame, use_mask=use_mask, keypoints=keypoints)
@@ -619,8 +643,14 @@ class BodyFitter:
         s_rigid = [o.sigma_start] * o.rigid_iterations
         results = {}
         states = {}
-        for hyp in o.hypotheses():
-            x0 = self.hypothesis_params(*hyp)
+        hyps = o.hypotheses()
+        if start is not None:
+            start = np.asarray(start, np.float64).reshape(-1)
+            if start.shape != (self.U,) or not np.all(np.isfinite(start)):
+                raise ValueError(f"BodyFitter.fit: start must be {self.U} finite values (θ, β, t)")
+            hyps = [PREVIOUS] + hyps
+        for hyp in hyps:
+            x0 = start.copy() if hyp == PREVIOUS else self.hypothesis_params(*hyp)
             if o.rigid_iterations:
                 x0, _, _ = self.run_stage(x0, o.rigid_iterations, s_rigid, rigid=True)
             x, e, _ = self.run_stage(x0, o.coarse_iterations, s_coarse or [o.sigma_mid])
@@ -639,6 +669,37 @@ class BodyFitter:
         return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(),
                              trans=x[3 * K + B:].copy(), residual=float(e), hypothesis=chosen,
                              residuals=dict(results), points=self.num_points)
+
+    def track(self, frame, previous, keypoints=None, use_mask=None, iterations=None) -> BodyFitResult:
+        """The body in a preprocessed ``frame``, warm-started from the previous frame's.
+
+        ``previous``: x (U,) = (θ (3K), β (B), t (3)) of the last frame (``BodyFitResult``'s
+        pose, betas, trans stacked). One LM stage of ``track_iterations`` (or ``iterations``)
+        over θ and t (β too with ``track_shape``) on the objective of ``fit``, its robust scale
+        falling from ``track_sigma_start`` to ``sigma_end``; keypoints, when given, weigh
+        ``w_keypoints_fine``. ``residual`` is the objective at ``sigma_end`` (comparable with
+        ``fit``'s). Raises ValueError as ``prepare`` does (no person in the frame)."""
+        o = self.options
+        x0 = np.asarray(previous, np.float64).reshape(-1)
+        if x0.shape != (self.U,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"BodyFitter.track: previous must be {self.U} finite values (θ, β, t)")
+        n = int(o.track_iterations if iterations is None else iterations)
+        self.prepare(frame, use_mask=use_mask, keypoints=keypoints)
+        K = self.K
+        mean = x0[: 3 * K].reshape(K, 3).copy()
+        mean[0] = 0.0
+        self.rot_mean.from_numpy(mean.astype(np.float32))
+        self._w_rot = o.w_track_temporal
+        try:
+            x, e, _ = self.run_stage(x0, n, self._sigmas(o.track_sigma_start, o.sigma_end, n),
+                                     keypoint_weight=o.w_keypoints_fine, hold_shape=not o.track_shape)
+        finally:
+            self.rot_mean.from_numpy(self.prior_mean.astype(np.float32))
+            self._w_rot = o.w_small_rotation
+        K, B = self.K, self.B
+        return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(),
+                             trans=x[3 * K + B:].copy(), residual=float(e), hypothesis=PREVIOUS,
+                             residuals={PREVIOUS: float(e)}, points=self.num_points)
 
     # ---- inspection (tests) ----------------------------------------------------------------
     def rows_numpy(self) -> dict:

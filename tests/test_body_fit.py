@@ -278,3 +278,66 @@ def test_fit_with_keypoints(scenes, fitter, model):
     res = fitter.fit(f, keypoints=fr.keypoints)
     err = _joint_error(model, res, joints)
     assert err <= JOINT_ERR_KP, err
+
+
+# ---------------------------------------------------------------------------- frame-to-frame tracking
+
+TRACK_ERR = 0.035       # metres: mean joint error of each tracked frame from the GT body (measured 2.0-2.6 cm, 160x120)
+TRACK_HAND_GAIN = 0.7   # the waving hand's error after tracking, at most this × holding the last pose (measured ≤ 0.5)
+
+
+@pytest.fixture(scope="module")
+def waving(tmp_path_factory, model):
+    """Four frames of the wave at 10 frames/s (three times a camera's motion per frame)."""
+    out = tmp_path_factory.mktemp("track") / "wave"
+    generate(out, SynthOptions(frames=4, fps=10.0, motion="wave", width=W, height=H, seed=6),
+             model=model, progress=False)
+    seq = open_sequence(out)
+    return seq, seq.gt()
+
+
+def _x_of(fitter, gt, t):
+    return np.r_[gt["poses"][t], gt["betas"], gt["trans"][t]]
+
+
+def test_track_follows_the_motion_from_the_last_frame(waving, fitter, model):
+    """From the GT body of frame 0, each frame tracked from the previous result: every frame's
+    mean joint error stays small, the waving hand is followed (its error well below that of
+    holding the previous frame's pose), and β is held."""
+    seq, gt = waving
+    hand = int(np.argmax(np.linalg.norm(gt["joints"][3] - gt["joints"][0], axis=1)))   # the joint that moved most
+    x = _x_of(fitter, gt, 0)
+    for t in (1, 2, 3):
+        prev = x.copy()
+        res = fitter.track(_frame(seq, seq[t], with_mask=True), prev, keypoints=seq[t].keypoints)
+        assert res.hypothesis == ("previous", 0.0) and np.isfinite(res.residual)
+        np.testing.assert_array_equal(res.betas, gt["betas"].astype(np.float64))
+        x = np.r_[res.pose, res.betas, res.trans]
+        joints = model.forward(res.betas, res.pose, res.trans).joints
+        err = np.linalg.norm(joints - gt["joints"][t], axis=1)
+        held = np.linalg.norm(model.forward(prev[3 * fitter.K: 3 * fitter.K + fitter.B], prev[: 3 * fitter.K],
+                                            prev[3 * fitter.K + fitter.B:]).joints - gt["joints"][t], axis=1)
+        assert err.mean() <= TRACK_ERR, (t, err.mean())
+        assert err[hand] <= TRACK_HAND_GAIN * held[hand], (t, err[hand], held[hand])
+
+
+def test_track_checks_its_start(waving, fitter):
+    seq, gt = waving
+    f = _frame(seq, seq[1], with_mask=True)
+    with pytest.raises(ValueError, match="previous"):
+        fitter.track(f, np.zeros(5))
+    bad = _x_of(fitter, gt, 0)
+    bad[4] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        fitter.track(f, bad)
+
+
+def test_fit_from_a_warm_start(waving, fitter, model):
+    """A refit with the last body as an extra hypothesis: it runs beside the starting poses and
+    the fit lands on the frame's body."""
+    seq, gt = waving
+    f = _frame(seq, seq[2], with_mask=True)
+    res = fitter.fit(f, start=_x_of(fitter, gt, 1))
+    assert ("previous", 0.0) in res.residuals and res.residuals[res.hypothesis] == res.residual
+    joints = model.forward(res.betas, res.pose, res.trans).joints
+    assert np.linalg.norm(joints - gt["joints"][2], axis=1).mean() <= TRACK_ERR

@@ -6,11 +6,15 @@ import pytest
 from tifusion import SMPLModel
 from tifusion.config import Config
 from tifusion.io import open_sequence
+from tifusion.solvers.body_fit import BodyFitOptions
 from tifusion.reconstructor import STATUS_REINITIALISED, STATUS_TRACKED, Reconstructor
 from tifusion.synth.scene import SynthOptions, generate
 
 TOL_FIT_CM = 5.0          # mean joint error of the first-frame fit (the issue's initialisation bound)
 TOL_JOINTS_M = 1e-5       # recorded joints against a forward pass of the recorded parameters
+#: Fewer starting poses than the defaults (the full set is measured by benchmarks/eval_body_init.py).
+FAST_FIT = BodyFitOptions(poses=("down", "a"), headings_deg=(0.0, 180.0), rigid_iterations=3, coarse_iterations=6,
+                          fine_iterations=12, keep_best=1)
 
 
 @pytest.fixture(scope="module")
@@ -21,14 +25,17 @@ def body():
 def test_reconstructor_runs_with_the_body(body, tmp_path):
     """All the body solvers beside the engine in one runtime (their sparse grids reserved: past
     the first 1024 SNode ids the sparse runtime is corrupted), the first frame fitted, the
-    later ones refined, and the records consistent."""
+    later ones tracked, and the records consistent."""
     seq_path = tmp_path / "seq"
     generate(seq_path, SynthOptions(frames=3, width=160, height=120, motion="rest"), model=body, progress=False)
     seq = open_sequence(seq_path)
     gt = seq.gt()
-    r = Reconstructor(Config(), body, seq.intrinsics)
+    r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
     infos = []
-    r.run(seq, callback=lambda rc, info: infos.append(info))
+    try:
+        r.run(seq, callback=lambda rc, info: infos.append(info))
+    finally:
+        r.release()
     assert [i["body_status"] for i in infos] == [STATUS_REINITIALISED, STATUS_TRACKED, STATUS_TRACKED]
     arrays = r.body_arrays()
     K = body.num_joints
@@ -41,3 +48,33 @@ def test_reconstructor_runs_with_the_body(body, tmp_path):
     # every surfel was bound: on-body ones exist and no row beyond the live count was touched
     d = r.surfels.to_numpy()
     assert d["on_body"].sum() > 0.5 * len(d["on_body"])
+
+
+def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path):
+    """The quality monitor: a frame with no person (empty depth) is skipped by the engine and
+    the body kept; the next frame with the person fits the body again from the starting poses
+    and the last good body ("reinitialised"), and tracking goes on from there."""
+    import cv2
+
+    seq_path = tmp_path / "seq"
+    generate(seq_path, SynthOptions(frames=5, width=160, height=120, motion="rest"), model=body, progress=False)
+    empty = seq_path / "depth" / "000002.png"
+    assert empty.is_file()
+    cv2.imwrite(str(empty), np.zeros((120, 160), np.uint16))
+    seq = open_sequence(seq_path)
+    gt = seq.gt()
+    r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
+    infos = []
+    try:
+        r.run(seq, callback=lambda rc, info: infos.append(info))
+    finally:
+        r.release()                 # its sparse grids go back to the runtime for the next one
+    with pytest.raises(RuntimeError, match="released"):
+        r.process(seq[0])
+    arrays = r.body_arrays()
+    assert "skipped" in infos[2]
+    assert list(arrays["status"]) == [STATUS_REINITIALISED, STATUS_TRACKED, "skipped", STATUS_REINITIALISED,
+                                      STATUS_TRACKED]
+    for t in (3, 4):
+        err = 100 * np.linalg.norm(arrays["joints"][t] - gt["joints"][t], axis=1).mean()
+        assert err <= TOL_FIT_CM, (t, err)

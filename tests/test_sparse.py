@@ -9,6 +9,7 @@ from tifusion.fields.hashgrid import CELL_MEMBERS, PointHashGrid
 
 LAYOUT = (("a", ti.i32, 1), ("b", ti.f32, 3))
 RELEASE_LAYOUT = (("z", ti.i32, 1),)
+TOPUP_LAYOUT = (("t", ti.f32, 1),)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -17,6 +18,7 @@ def early_grids(taichi_runtime):
     past the limit."""
     sparse.reserve(RELEASE_LAYOUT, 2, 2)
     PointHashGrid.reserve(1, cells_per_axis=16, block_size=4)
+    sparse.reserve(TOPUP_LAYOUT, 2, 2, copies=2)
 
 
 def _many_snodes():
@@ -92,3 +94,21 @@ def test_released_grid_serves_the_next_request():
     assert second.cell_count is first.cell_count
     second.build(pts, 20, 0.2)
     assert int(second.count[None]) == 20 and int(second.n_cells[None]) > 0
+
+
+def test_reserve_tops_up_to_the_count_asked():
+    """reserve creates only the grids missing from the free ones: a released grid counts, so a
+    second owner that reserves again (a new engine, after the ids passed the limit) builds
+    nothing, where building would be refused."""
+    _many_snodes()
+    assert sparse.reserved(TOPUP_LAYOUT, 2, 2) == 2
+    sparse.reserve(TOPUP_LAYOUT, 2, 2, copies=2)         # both free already: nothing is built
+    sparse.reserve(TOPUP_LAYOUT, 2, 2, copies=1)
+    assert sparse.reserved(TOPUP_LAYOUT, 2, 2) == 2
+    g = sparse.cells(TOPUP_LAYOUT, 2, 2)
+    assert sparse.reserved(TOPUP_LAYOUT, 2, 2) == 1
+    with pytest.raises(RuntimeError, match="1024"):
+        sparse.reserve(TOPUP_LAYOUT, 2, 2, copies=2)     # one missing, and past the limit
+    sparse.release(g)
+    sparse.reserve(TOPUP_LAYOUT, 2, 2, copies=2)         # the released one counts
+    assert sparse.reserved(TOPUP_LAYOUT, 2, 2) == 2

@@ -9,14 +9,21 @@ step with the fused surface:
    β, θ and the root translation, BODY_25 keypoints when the frame carries them), then the
    surfels are bound to it (``solvers.body_binding``: on-body / far-body flag, 4 nearest body
    vertices);
-2. every later frame: after fusion, β, θ and the translation are refined against the live
-   on-body surfels (``solvers.body_refine``, E_shape: point-to-surface distances of the posed
-   body vertices to the live surface, pulled toward the previous frame's values); the rows
-   fusion appended are bound to the refined body; after a reinitialisation of the surfel
-   model every surfel is bound again.
+2. every later frame (``body_mode``, default "track"): θ and the root translation are fitted
+   to the frame's person points warm-started from the last frame (``BodyFitter.track``: the
+   first-frame objective, one LM stage, β held, temporal rows holding unseen limbs); "refine"
+   instead refines β, θ and t against the fused live on-body surfels (``solvers.body_refine``,
+   E_shape), and "track+refine" does both. The rows fusion appended are bound to the body;
+   after a reinitialisation of the surfel model every surfel is bound again.
+3. quality monitor: after frames without a person, or when a frame's tracking objective is
+   above ``refit_factor`` × the median of the last ``REFIT_WINDOW`` tracked frames', the body
+   is fitted again from the starting poses and from the last good body (status
+   "reinitialised").
 
-This is the body fitted to the fused surface after each frame. Solving the pose jointly with
-the warp field (the body terms inside the Gauss–Newton solve) is the next step; the API stays.
+Measured on the synthetic sequences (``benchmarks/eval_tracking.py``, BENCHMARKS.md), "track"
+follows the body and "track+refine" drifts with the fused surface, so "track" is the default.
+Solving the pose jointly with the warp field (the body terms inside the Gauss–Newton solve) is
+not done yet; the API stays.
 
 Per-frame records (``body_records``): frame index, status (``"reinitialised"``: the body was
 fitted from its starting poses; ``"tracked"``: refined from the previous frame; ``"skipped"``:
@@ -38,6 +45,12 @@ log = logging.getLogger("tifusion.reconstructor")
 STATUS_TRACKED = "tracked"
 STATUS_REINITIALISED = "reinitialised"
 STATUS_SKIPPED = "skipped"
+#: ``body_mode`` values: "track" fits the body to each frame's person points warm-started from
+#: the last frame (``BodyFitter.track``); "refine" refines it against the fused live surfels
+#: (``BodyRefiner``); "track+refine" does both, in that order.
+BODY_MODES = ("track", "refine", "track+refine")
+#: Tracked frames whose objectives the quality monitor's median is taken over.
+REFIT_WINDOW = 10
 
 
 def _model_of(model):
@@ -67,7 +80,8 @@ class Reconstructor:
     """
 
     def __init__(self, config: Config | None = None, model="builtin", intrinsics=None, body: bool = True,
-                 fit_options=None, refine_options=None, binding_options=None, profile: bool = False):
+                 fit_options=None, refine_options=None, binding_options=None, profile: bool = False,
+                 body_mode: str = "track", refit_factor: float = 3.0):
         from .surfel_fusion import SurfelFusion
 
         self.config = config or Config()
@@ -84,6 +98,14 @@ class Reconstructor:
         self._refine_options = refine_options
         self._binding_options = binding_options
         self._fitter = self._refiner = self._binder = None
+        if body_mode not in BODY_MODES:
+            raise ValueError(f"Reconstructor: body_mode must be one of {BODY_MODES}, not {body_mode!r}")
+        #: how the body follows a frame (``BODY_MODES``)
+        self.body_mode = body_mode
+        #: a tracked frame whose objective exceeds this × the recent median is fitted again
+        self.refit_factor = float(refit_factor)
+        self.last_body_residual = None
+        self._residuals = []
         self.body_records = []
         #: (β (B,), θ (3K,), t (3,)) of the last fitted or refined body, float64, or None.
         self.body_params = None
@@ -146,9 +168,59 @@ class Reconstructor:
         log.info("body fitted at frame %s from the %s start (residual %.4g, %d points)",
                  getattr(frame, "index", "?"), res.hypothesis, res.residual, res.points)
 
+    def _x(self, params):
+        b, p, tr = params
+        return np.r_[np.asarray(p, np.float64), np.asarray(b, np.float64), np.asarray(tr, np.float64)]
+
+    def _refit(self, frame, why: str) -> str:
+        """Fit the body again from the starting poses and from the last good body."""
+        kp = getattr(frame, "keypoints", None)
+        res = self._fitter.fit(self.engine.frame, keypoints=kp, start=self._x(self.body_params))
+        self.body_params = (res.betas.copy(), res.pose.copy(), res.trans.copy())
+        self.model.forward(*self.body_params)
+        self.last_body_residual = res.residual
+        self._residuals = []
+        log.info("frame %s: body fitted again (%s); objective %.4g from the %s start",
+                 getattr(frame, "index", "?"), why, res.residual, res.hypothesis)
+        return STATUS_REINITIALISED
+
+    def _track_body(self, frame, info) -> str:
+        """The body at a processed frame after the first (``body_mode``); returns the status.
+
+        Quality monitor ("track" modes): after frames the engine skipped (no person in view)
+        and when the tracking objective exceeds ``refit_factor`` × the median of the last
+        ``REFIT_WINDOW`` tracked frames', the body is fitted again (``BodyFitter.fit`` from its
+        starting poses plus the last good body) and the frame is recorded "reinitialised"."""
+        mode = self.body_mode
+        b, p, tr = self.body_params
+        if mode in ("track", "track+refine"):
+            if self.body_records and self.body_records[-1]["status"] == STATUS_SKIPPED:
+                return self._refit(frame, "the person was out of view")
+            kp = getattr(frame, "keypoints", None)
+            try:
+                res = self._fitter.track(self.engine.frame, self._x(self.body_params), keypoints=kp)
+            except ValueError as exc:              # too few person points: the body stays as it was
+                log.warning("frame %s: body not tracked: %s", getattr(frame, "index", "?"), exc)
+                return STATUS_SKIPPED
+            self.last_body_residual = res.residual
+            window = self._residuals[-REFIT_WINDOW:]
+            if len(window) >= 3 and res.residual > self.refit_factor * float(np.median(window)):
+                return self._refit(frame, f"tracking objective {res.residual:.3g} above {self.refit_factor:g}× "
+                                          f"the recent median {float(np.median(window)):.3g}")
+            self._residuals.append(res.residual)
+            b, p, tr = res.betas, res.pose, res.trans
+            self.model.forward(b, p, tr)
+        if mode in ("refine", "track+refine"):
+            res = self._refiner.refine(b, p, tr, surfel_count=int(info["surfels"]))
+            b, p, tr = res.betas, res.pose, res.trans
+        self.body_params = (np.asarray(b, np.float64), np.asarray(p, np.float64), np.asarray(tr, np.float64))
+        return STATUS_TRACKED
+
     def process(self, frame) -> dict:
         """Advance one frame (a ``tifusion.io.Frame``); the engine's dict plus ``body`` (ms) and
         ``body_status``."""
+        if getattr(self, "_released", False):
+            raise RuntimeError("Reconstructor.process: this reconstructor was released (release())")
         if self.use_body and self._fitter is None:
             # Every field is allocated before the first kernel runs: the body solvers' fields
             # join the engine's before any launch (sparse grids of a tree added after kernels
@@ -172,10 +244,7 @@ class Reconstructor:
             self._fit(frame)
             status = STATUS_REINITIALISED
         else:
-            b, p, tr = self.body_params
-            res = self._refiner.refine(b, p, tr, surfel_count=int(info["surfels"]))
-            self.body_params = (res.betas, res.pose, res.trans)
-            status = STATUS_TRACKED
+            status = self._track_body(frame, info)
             # the body fields are posed at the result: bind what fusion appended, or everything
             # after the surfel model was rebuilt
             if "reinit_reason" in info:
@@ -200,6 +269,18 @@ class Reconstructor:
             if callback is not None:
                 callback(self, info)
         return self.body_records
+
+    def release(self) -> None:
+        """Hand the sparse grids of the engine and of the body solvers back for a later
+        ``Reconstructor`` in the same Taichi runtime (``tifusion.fields.sparse``). This one must
+        not process frames afterwards; its fields and records stay readable."""
+        self.engine.release()
+        for solver in (self._fitter, self._refiner, self._binder):
+            if solver is not None and getattr(solver, "knn", None) is not None:
+                solver.knn.grid.release()
+                solver.knn = None
+        self._fitter = self._refiner = self._binder = None
+        self._released = True
 
     # ---- outputs ------------------------------------------------------------------------------
     def body_arrays(self) -> dict:
