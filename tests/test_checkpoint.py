@@ -45,8 +45,11 @@ TOL_EXACT = 0.0          # single-threaded CPU runs are bit-identical (module do
 FRAMES = 16
 CAPACITY = ["--set", "capacity.surfels=40000", "--set", "capacity.nodes=2048"]
 # A reinitialisation every 3 processed frames: one before the first checkpoint, others after it.
+# Fewer body-fit starting poses than the defaults (two fits per run: frame 0 and after the gap).
+FAST_FIT = ["--set", 'body_fit.poses=["down", "a"]', "--set", "body_fit.headings_deg=[0.0]",
+            "--set", "body_fit.fine_iterations=10", "--set", "body_fit.keep_best=1"]
 RUN_ARGS = ["--arch", "cpu", "--quiet", *CAPACITY, "--set", "pipeline.reinit_every=3",
-            "--checkpoint-every", "4", "--save-every", "2"]
+            "--checkpoint-every", "4", "--save-every", "2", *FAST_FIT]
 SINGLE_THREAD = dict(os.environ, TI_CPU_MAX_NUM_THREADS="1")
 
 
@@ -252,6 +255,13 @@ def test_killed_run_resumes_to_the_uninterrupted_outputs(killed_and_resumed):
         assert len(pa) == len(pb) > 500, name
         for field, _ in PLY_PROPERTIES:
             assert np.allclose(pa[field].astype(np.float64), pb[field], rtol=0.0, atol=TOL_EXACT), (name, field)
+    za, zb = (dict(np.load(d / "body.npz")) for d in (a, b))
+    assert set(za) == set(zb) >= {"betas", "poses", "trans", "joints", "joint_names", "frames", "status"}
+    for k in za:
+        assert za[k].dtype == zb[k].dtype and za[k].shape == zb[k].shape, k
+        assert np.array_equal(za[k], zb[k]), k                # the body continues exactly as well
+    assert list(za["frames"]) == list(range(FRAMES)[:1]) + list(range(2, FRAMES))   # index 1 unreadable
+    assert za["status"][1] == "skipped" and za["status"][2] == "reinitialised"      # index 2 empty, then refit
     ta, tb = (json.loads((d / "timings.json").read_text()) for d in (a, b))
     assert len(ta) == len(tb) == FRAMES - 1                   # index 1 unreadable; index 2 read, skipped
     for x, y in zip(ta, tb):
@@ -278,8 +288,14 @@ def test_save_every_writes_live_plys(killed_and_resumed):
     timings = {t["index"]: t for t in json.loads((r["B"] / "timings.json").read_text())}
     processed = [i for i, t in sorted(timings.items()) if "skipped" not in t]
     want = [f"surfels_live_{i:05d}.ply" for i in processed[1::2]]       # after every 2nd processed frame
+    meshes = [f"body_{i:05d}.obj" for i in processed[1::2]]              # the posed body beside each
     for d in (r["A"], r["B"]):
-        assert sorted(p.name for p in (d / "live").iterdir()) == want
+        assert sorted(p.name for p in (d / "live").iterdir()) == sorted(want + meshes)
+    for name in meshes:
+        mesh = trimesh.load(r["B"] / "live" / name, process=False)
+        assert len(mesh.faces) > 1000 and np.isfinite(mesh.vertices).all()
+        assert 1.5 < np.median(mesh.vertices[:, 2]) < 3.5
+        assert (r["A"] / "live" / name).read_bytes() == (r["B"] / "live" / name).read_bytes(), name
     for name in want:
         cloud = trimesh.load(r["B"] / "live" / name)
         assert len(cloud.vertices) == timings[int(name[13:18])]["surfels"]

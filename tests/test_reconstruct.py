@@ -12,6 +12,12 @@ from tifusion.reconstruct import PLY_PROPERTIES, surfels_ply_bytes
 from tifusion.synth.scene import SynthOptions, generate
 
 
+#: Fewer body-fit starting poses than the defaults (the full set: benchmarks/eval_body_init.py).
+FAST_FIT = ["--set", 'body_fit.poses=["down", "a"]', "--set", "body_fit.headings_deg=[0.0, 180.0]",
+            "--set", "body_fit.fine_iterations=12", "--set", "body_fit.keep_best=1"]
+TOL_JOINTS_CM = 5.0     # mean joint error of every frame with the body (the fit's bound)
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """8 frames at 160x120 (the sizes and capacities of test_surfel_fusion's runs): frame 3's
@@ -27,7 +33,7 @@ def run(tmp_path_factory):
     (d / "000006.png").write_bytes(encode_png(np.full((120, 160), 200, np.uint8)))
     out = root / "out"
     status = cli.main(["reconstruct", str(seq), "--out", str(out), "--arch", "cpu", "--quiet",
-                       "--set", "capacity.surfels=40000", "--set", "capacity.nodes=2048"])
+                       "--set", "capacity.surfels=40000", "--set", "capacity.nodes=2048", *FAST_FIT])
     return status, seq, out
 
 
@@ -54,6 +60,27 @@ def test_outputs_exist_and_parse(run):
         nrm = np.stack([raw["nx"], raw["ny"], raw["nz"]], -1)
         assert np.allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-3)
         assert (raw["confidence"] >= 1).all() and (raw["radius"] > 0).all()
+
+
+def test_body_npz_follows_the_sequence(run):
+    """body.npz: one record per frame that reached the engine; the frame the engine skipped
+    (no person) keeps the body and the next one is fitted again; joints near the ground truth."""
+    status, seq, out = run
+    assert status == 0
+    summary = json.loads((out / "run.json").read_text())
+    with np.load(out / "body.npz") as z:
+        body = {k: z[k] for k in z.files}
+    assert list(body["frames"]) == [0, 1, 2, 4, 5, 7]                  # 3 and 6 unreadable
+    assert list(body["status"]) == ["reinitialised", "tracked", "tracked", "tracked", "skipped", "reinitialised"]
+    T, K = len(body["frames"]), len(body["joint_names"])
+    assert body["poses"].shape == (T, 3 * K) and body["trans"].shape == (T, 3) and body["joints"].shape == (T, K, 3)
+    assert body["betas"].ndim == 1 and np.isfinite(body["joints"]).all()
+    gt = np.load(seq / "gt.npz")
+    where = {int(i): t for t, i in enumerate(gt["frame_index"])}
+    for t, idx in enumerate(body["frames"]):
+        err = 100 * np.linalg.norm(body["joints"][t] - gt["joints"][where[int(idx)]], axis=1).mean()
+        assert err <= TOL_JOINTS_CM, (int(idx), err)
+    assert summary["body"]["frames"] == T and summary["body"]["reinitialised"] == 2
 
 
 def test_ply_writer_round_trip():
@@ -129,7 +156,7 @@ def test_render_flag_draws_every_processed_frame(run, tmp_path):
 
     _, seq, _ = run
     out = tmp_path / "rendered"
-    status = cli.main(["reconstruct", str(seq), "--out", str(out), "--arch", "cpu", "--quiet", "--render",
+    status = cli.main(["reconstruct", str(seq), "--out", str(out), "--arch", "cpu", "--quiet", "--render", "--model", "none",
                        "--turntable-views", "4", "--set", "capacity.surfels=40000", "--set", "capacity.nodes=2048"])
     assert status == 0
     summary = json.loads((out / "run.json").read_text())

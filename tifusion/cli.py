@@ -317,7 +317,8 @@ def _cmd_reconstruct(args) -> int:
                               on_bad_frame=args.on_bad_frame, progress=not args.quiet,
                               checkpoint_every=args.checkpoint_every, resume=args.resume,
                               save_every=args.save_every, render=args.render,
-                              render_options={"shade": args.shade, "turntable_views": args.turntable_views})
+                              render_options={"shade": args.shade, "turntable_views": args.turntable_views},
+                              model=args.model)
     except (CheckpointError, RenderUnavailable) as exc:
         raise UsageError(str(exc)) from None
     print(format_summary(summary))
@@ -328,7 +329,8 @@ def _cmd_reconstruct(args) -> int:
 def add_reconstruct_parser(subparsers) -> None:
     p = subparsers.add_parser("reconstruct", help="fuse a depth sequence into a surfel model",
                               description="Track and fuse a depth (RGB-D or depth-only) sequence into a "
-                                          "warped surfel model; writes surfels_ref.ply, "
+                                          "warped surfel model and track the body in it; writes body.npz "
+                                          "(with a body model), surfels_ref.ply, "
                                           "surfels_live_final.ply, timings.json, run.json and run.log. "
                                           "With --checkpoint-every N a run killed at any point can be "
                                           "continued with --resume; the outputs then equal an "
@@ -336,6 +338,9 @@ def add_reconstruct_parser(subparsers) -> None:
     p.add_argument("sequence", help="a sequence folder (tifusion, TUM or VolumeDeform layout)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
+    p.add_argument("--model", default="builtin", metavar="builtin|PATH|none",
+                   help="the body model tracked in the surfels: the built-in body (default), an SMPL-format "
+                        "model file, or none for the surfel engine alone (no body.npz)")
     p.add_argument("--config", default=None, help="a TOML configuration file (tifusion config --dump)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="a configuration override")
     p.add_argument("--frames", default=None, metavar="A:B", help="frame indices A (inclusive) to B (exclusive)")

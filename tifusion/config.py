@@ -40,9 +40,14 @@ def _sections():
     from tifusion.solvers.rigid_icp import RigidICPOptions
     from tifusion.solvers.warp import WarpOptions
 
+    from tifusion.solvers.body_binding import BodyBindingOptions
+    from tifusion.solvers.body_fit import BodyFitOptions
+    from tifusion.solvers.body_refine import BodyRefineOptions
+
     sections = [("preprocess", PreprocessOptions), ("rigid_icp", RigidICPOptions), ("warp", WarpOptions),
                 ("graph", GraphBuildOptions), ("pcg", PCGOptions), ("fusion", FusionOptions),
-                ("body_knn", KNNOptions)]
+                ("body_knn", KNNOptions), ("body_fit", BodyFitOptions), ("body_refine", BodyRefineOptions),
+                ("body_binding", BodyBindingOptions)]
     try:
         from tifusion.solvers.warp_solver import WarpSolverOptions
 
@@ -229,6 +234,10 @@ def _coerce(value, hint, where):
         return value
     if hint in (float, int, bool, str):
         raise ConfigError(f"{where}: expected {hint.__name__}, got {value!r}")
+    if hint is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(value)
     return value
 
 

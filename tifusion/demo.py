@@ -80,7 +80,8 @@ def run_demo(out="out/demo", options: DemoOptions | None = None, *, arch: str = 
     t_seq = time.perf_counter()
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    summary = reconstruct(seq_dir, run_dir, Config(), arch=chosen, save_every=o.save_every, progress=progress)
+    summary = reconstruct(seq_dir, run_dir, Config(), arch=chosen, save_every=o.save_every, progress=progress,
+                          model=body)
     t_run = time.perf_counter()
     renders = None
     if o.render:

@@ -1,8 +1,14 @@
 """``tifusion reconstruct``: a depth sequence in, a fused surfel model and its records out.
 
-For now this drives the body-free engine (``tifusion.surfel_fusion.SurfelFusion``); the body
-tracking joins it later. Outputs in OUT, each written atomically (temporary file, then rename):
+With a body model (``model``, default the built-in body) this drives ``tifusion.Reconstructor``
+(the surfel engine with the body fitted and tracked in it); with ``model=None`` the body-free
+engine (``tifusion.surfel_fusion.SurfelFusion``). Outputs in OUT, each written atomically
+(temporary file, then rename):
 
+- ``body.npz`` (with the body): ``betas`` (B,), ``poses`` (T, 3K) axis-angle radians, ``trans``
+  (T, 3) metres, ``joints`` (T, K, 3) metres in the camera frame, ``joint_names`` (K,),
+  ``frames`` (T,) frame indices, ``status`` (T,): "tracked", "reinitialised" (fitted from the
+  starting poses) or "skipped" (the frame was skipped; the body kept);
 - ``surfels_ref.ply`` and ``surfels_live_final.ply``: the reference and the final live surfels,
   binary little-endian PLY vertices with ``x y z`` (metres, camera frame of the reference /
   the last frame), ``nx ny nz`` (unit), ``red green blue`` (uint8), ``confidence``
@@ -102,6 +108,29 @@ def write_surfels_ply(path, surfels: dict, which: str = "live") -> Path:
     return atomic_write_bytes(path, data, fsync=False)
 
 
+def write_body_npz(path, arrays: dict) -> Path:
+    """Write ``Reconstructor.body_arrays()`` to ``path`` (``body.npz``) atomically: betas (B,),
+    poses (T, 3K) radians, trans (T, 3) metres, joints (T, K, 3) metres in the camera frame,
+    joint_names (K,), frames (T,) frame indices, status (T,) "tracked" / "reinitialised" /
+    "skipped"."""
+    data = {k: np.asarray(v) for k, v in arrays.items()}
+    data["joint_names"] = data["joint_names"].astype(str)
+    data["status"] = data["status"].astype(str)
+    return atomic_write(path, lambda fh: np.savez(fh, **data), binary=True, fsync=False)
+
+
+def write_obj(path, vertices, faces) -> Path:
+    """A triangle mesh (vertices (N, 3) metres, faces (F, 3) 0-based) as Wavefront OBJ, atomically."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1, 3) + 1
+    if not np.isfinite(v).all():
+        raise ValueError("write_obj: vertices have non-finite values")
+    text = "# tifusion body mesh (metres, camera frame)\n"
+    text += "".join(f"v {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in v)
+    text += "".join(f"f {a} {b} {c}\n" for a, b, c in f)
+    return atomic_write_bytes(path, text.encode("ascii"), fsync=False)
+
+
 def _write_json(path, obj) -> None:
     atomic_write(path, lambda fh: json.dump(obj, fh, indent=1, default=_json_default), binary=False, fsync=False)
 
@@ -133,7 +162,8 @@ def _device_name(arch: str) -> str:
 
 def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=None, on_bad_frame: str = "skip",
                 progress: bool = True, checkpoint_every: int = 0, resume: bool = False,
-                save_every: int = 0, render: bool = False, render_options: dict | None = None) -> dict:
+                save_every: int = 0, render: bool = False, render_options: dict | None = None,
+                model="builtin") -> dict:
     """Run the engine over a sequence folder and write the outputs into ``out`` (module docstring).
 
     Args:
@@ -152,8 +182,10 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
             final reference model). A resumed run re-encodes live.mp4 from all the frame PNGs.
             Needs offline rendering (Vulkan), checked before the run starts.
         render_options: keyword arguments of ``RunRenderer`` (shade, fps, turntable_views).
-        save_every: write OUT/live/surfels_live_{index:05d}.ply every this many processed
-            frames (0: never).
+        save_every: write OUT/live/surfels_live_{index:05d}.ply (and, with the body,
+            OUT/live/body_{index:05d}.obj) every this many processed frames (0: never).
+        model: the body: "builtin", the path of an SMPL-format model file, an ``SMPLModel``, or
+            None / "none" for the surfel engine alone (no body.npz).
 
     Returns the summary dict that ``run.json`` holds.
     """
@@ -172,6 +204,14 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise ValueError(f"{name} must be a whole number of frames >= 0, not {v!r}")
     cfg = config or Config()
+    use_body = not (model is None or (isinstance(model, str) and model.lower() == "none"))
+    body_model = None
+    if use_body:
+        from .body.model import SMPLModel
+
+        # read (and checked) before anything is written: a bad model file is a one-line error
+        body_model = model if isinstance(model, SMPLModel) else (
+            SMPLModel.builtin() if model == "builtin" else SMPLModel.load(model))
     if render:
         from .render import RenderUnavailable, vulkan_available
 
@@ -215,7 +255,12 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
     try:
         chosen = _ensure_runtime(arch)
         log.info("sequence %s (%s layout, %d frames), arch %s", seq.path, seq.layout, len(seq), chosen)
-        engine = SurfelFusion(cfg, seq.intrinsics)
+        if use_body:
+            from .reconstructor import Reconstructor
+
+            engine = Reconstructor(cfg, body_model, seq.intrinsics)
+        else:
+            engine = SurfelFusion(cfg, seq.intrinsics)
         timings = []
         reader_skipped = []          # (index, reason) the reader skipped before the checkpoint resumed from
         resumed_from = []
@@ -258,11 +303,15 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
                 if "skipped" not in info:
                     n_processed += 1
                     if renderer is not None:
-                        renderer.add_frame(int(fr.index), engine.live_surfels(), fr.depth)
+                        renderer.add_frame(int(fr.index), engine.live_surfels(), fr.depth,
+                                           body_mesh=engine.body_mesh() if use_body else None)
                     if save_every and n_processed % save_every == 0:
                         (out / LIVE_DIR).mkdir(exist_ok=True)
                         write_surfels_ply(out / LIVE_DIR / f"surfels_live_{int(fr.index):05d}.ply",
                                           engine.surfels.to_numpy(), "live")
+                        mesh = engine.body_mesh() if use_body else None
+                        if mesh is not None:
+                            write_obj(out / LIVE_DIR / f"body_{int(fr.index):05d}.obj", *mesh)
                     if checkpoint_every and n_processed % checkpoint_every == 0:
                         save_checkpoint(ckpt_path, engine, {
                             "run": run_key, "timings": timings, "reader_skipped": all_reader_skips(),
@@ -271,9 +320,10 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
                         log.info("checkpoint after frame %d (%d processed): %s", fr.index, n_processed, ckpt_path)
                 if progress and (tty or k % 10 == 0 or k + 1 == n_total):
                     status = "skipped" if info.get("skipped") else info.get("reinit_reason", "tracked")
+                    body_ms = f", body {info['body']:6.1f} ms {info.get('body_status', ''):13s}" if "body" in info else ""
                     sys.stderr.write(f"{chr(13) if tty else ''}frame {k + 1}/{n_total} (index {fr.index}): "
                                      f"{info['total']:7.1f} ms, {info['surfels']} surfels, {info['nodes']} nodes, "
-                                     f"unexplained {100 * engine.unexplained:4.1f} %, {status:10s}"
+                                     f"unexplained {100 * engine.unexplained:4.1f} %, {status:10s}{body_ms}"
                                      f"{'' if tty else chr(10)}")
                     sys.stderr.flush()
         if tty:
@@ -287,6 +337,13 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         write_surfels_ply(out / "surfels_ref.ply", state, "ref")
         write_surfels_ply(out / "surfels_live_final.ply", state, "live")
         _write_json(out / "timings.json", timings)
+        body_info = None
+        if use_body:
+            arrays = engine.body_arrays()
+            write_body_npz(out / "body.npz", arrays)
+            st = [str(v) for v in arrays["status"]]
+            body_info = {"model": getattr(body_model, "source", None) or "unknown", "mode": engine.body_mode,
+                         "frames": len(st), **{k: st.count(k) for k in ("tracked", "reinitialised", "skipped")}}
         renders = None
         if renderer is not None:
             ref = {"position": state["ref_pos_conf"][:, :3], "normal": state["ref_normal_radius"][:, :3],
@@ -307,7 +364,7 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
             "frames_read": len(timings), "frames_processed": len(processed), "skipped": skipped,
             "reinitialisations": [{"frame": t, "reason": r} for t, r in engine.reinit_log],
             "surfels": int(state["count"]), "nodes": engine.graph.node_count(),
-            "dropped_surfels": int(state["dropped"]),
+            "dropped_surfels": int(state["dropped"]), "body": body_info,
             "ms_per_frame_median": statistics.median([t["total"] for t in processed]) if processed else None,
             "wall_s": wall_before + time.perf_counter() - t_start, "resumed_from": resumed_from,
             "renders": None if renders is None else {"live_mp4": renders["live_mp4"],
@@ -374,6 +431,10 @@ def format_summary(summary: dict) -> str:
             ("reinitialisations", ", ".join(f"{r['frame']} ({r['reason']})" for r in summary["reinitialisations"])
              or "none"),
             ("wall time", f"{summary['wall_s']:.1f} s")]
+    b = summary.get("body")
+    if b:
+        rows.insert(4, ("body (body.npz)", f"{b['frames']} frames: {b['tracked']} tracked, {b['reinitialised']} fitted, "
+                                           f"{b['skipped']} skipped ({b['model']})"))
     if summary.get("resumed_from"):
         rows.append(("resumed after", ", ".join(f"frame {r['frame_index']}" for r in summary["resumed_from"])))
     width = max(len(k) for k, _ in rows)

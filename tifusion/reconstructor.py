@@ -72,7 +72,8 @@ class Reconstructor:
         intrinsics: the sequence's ``tifusion.io.Intrinsics`` (or given at ``run``).
         body: False runs the surfel engine alone (no body records).
         fit_options / refine_options / binding_options: options of the three body solvers
-            (``BodyFitOptions``, ``BodyRefineOptions``, ``BodyBindingOptions``; defaults when None).
+            (``BodyFitOptions``, ``BodyRefineOptions``, ``BodyBindingOptions``); None takes the
+            configuration's ``body_fit``, ``body_refine`` and ``body_binding`` sections.
 
     Attributes: ``engine`` (the ``SurfelFusion``: its ``surfels``, ``graph`` and ``frame``
     fields), ``model`` (the ``SMPLModel``; its ``fields`` hold the body posed at the last frame),
@@ -123,6 +124,83 @@ class Reconstructor:
     def frame(self):
         return self.engine.frame
 
+    @property
+    def intrinsics(self):
+        return self.engine.intrinsics
+
+    @property
+    def skipped(self):
+        """(index, reason) of the frames the engine skipped."""
+        return self.engine.skipped
+
+    @property
+    def reinit_log(self):
+        """(frame, reason) of the engine's reinitialisations of the surfel model."""
+        return self.engine.reinit_log
+
+    @property
+    def unexplained(self) -> float:
+        return self.engine.unexplained
+
+    @property
+    def timings(self):
+        return self.engine.timings
+
+    def state_dict(self) -> dict:
+        """The engine's ``state_dict()`` plus ``body``: ``mode``, ``params`` (``betas``, ``pose``,
+        ``trans`` float64, or None before the first fit), ``records`` (``body_records``),
+        ``residuals`` (the quality monitor's window) and ``last_residual``. The surfels' body
+        binding (on-body flags, nearest body vertices and weights) is in the engine's surfels."""
+        d = self.engine.state_dict()
+        params = None
+        if self.body_params is not None:
+            b, p, tr = self.body_params
+            params = {"betas": np.asarray(b, np.float64), "pose": np.asarray(p, np.float64),
+                      "trans": np.asarray(tr, np.float64)}
+        d["body"] = {"use_body": self.use_body, "mode": self.body_mode, "params": params,
+                     "records": [dict(r) for r in self.body_records],
+                     "residuals": [float(v) for v in self._residuals],
+                     "last_residual": None if self.last_body_residual is None else float(self.last_body_residual)}
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore a ``state_dict()``; afterwards ``process`` goes on as the saved reconstructor
+        would. Raises ValueError (before changing anything) when the state is not one of a
+        reconstructor with the same body setting, or as ``SurfelFusion.load_state_dict`` does."""
+        from .surfel_fusion import state_mismatch
+
+        body = d.get("body")
+        if not isinstance(body, dict) or bool(body.get("use_body")) != self.use_body:
+            raise ValueError("Reconstructor.load_state_dict: not the state of a reconstructor "
+                             f"{'with' if self.use_body else 'without'} the body")
+        engine_state = {k: v for k, v in d.items() if k != "body"}
+        why = state_mismatch(engine_state, self.engine.config, self.engine.intrinsics)
+        if why:
+            raise ValueError(f"Reconstructor.load_state_dict: {why}")
+        e = self.engine
+        if self.use_body and self._fitter is None:
+            # every field before the first launch, as in process()
+            if not e._built:
+                if e.intrinsics is None and engine_state.get("intrinsics") is not None:
+                    from .io.frames import Intrinsics
+
+                    e.intrinsics = Intrinsics(**engine_state["intrinsics"])
+                if e.intrinsics is None:
+                    raise ValueError("Reconstructor.load_state_dict: intrinsics are needed")
+                e._build(e.intrinsics)
+            self._build_body()
+        e.load_state_dict(engine_state)
+        self.body_mode = str(body.get("mode", self.body_mode))
+        params = body.get("params")
+        self.body_params = None if params is None else (
+            np.asarray(params["betas"], np.float64), np.asarray(params["pose"], np.float64),
+            np.asarray(params["trans"], np.float64))
+        self.body_records = [dict(r) for r in body.get("records", [])]
+        self._residuals = [float(v) for v in body.get("residuals", [])]
+        self.last_body_residual = body.get("last_residual")
+        if self.use_body and self.body_params is not None:
+            self.model.forward(*self.body_params)          # the body fields posed as saved
+
     def live_surfels(self) -> dict:
         """numpy copies of the live surfels (``SurfelFusion.live_surfels``)."""
         return self.engine.live_surfels()
@@ -141,12 +219,14 @@ class Reconstructor:
         from .solvers.body_refine import BodyRefineOptions, BodyRefiner
 
         e = self.engine
+        c = self.config
         self._fitter = BodyFitter(self.model, e.frame.height, e.frame.width,
-                                  self._fit_options or BodyFitOptions())
-        self._refiner = BodyRefiner(self.model, e.surfels, self._refine_options or BodyRefineOptions(),
+                                  self._fit_options or getattr(c, "body_fit", None) or BodyFitOptions())
+        self._refiner = BodyRefiner(self.model, e.surfels,
+                                    self._refine_options or getattr(c, "body_refine", None) or BodyRefineOptions(),
                                     frame=e.frame)
         self._binder = BodyBinder(e.surfels, self.model.fields, e.builder,
-                                  self._binding_options or BodyBindingOptions())
+                                  self._binding_options or getattr(c, "body_binding", None) or BodyBindingOptions())
 
     def _record(self, frame, status, t_ms):
         b, p, tr = self.body_params

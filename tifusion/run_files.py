@@ -185,7 +185,8 @@ def read_body_npz(path) -> dict | None:
     """``body.npz`` (module docstring) as a dict, or None when the file does not exist.
 
     Returns joints (T, K, 3) float64 metres, frame_index (T,) int64, joint_names (K,) str or
-    None, and vertices (T, N, 3) / faces (F, 3) when present.
+    None; betas (B,), poses (T, 3K), trans (T, 3) and status (T,) when present (``tifusion
+    reconstruct`` writes them), and vertices (T, N, 3) / faces (F, 3) when present.
     """
     path = Path(path)
     if not path.is_file():
@@ -216,6 +217,14 @@ def read_body_npz(path) -> dict | None:
         if len(names) != joints.shape[1]:
             raise RunFilesError(path, f"{len(names)} joint_names for {joints.shape[1]} joints")
     out = {"joints": joints.astype(np.float64), "frame_index": frames.astype(np.int64), "joint_names": names}
+    if all(k in d for k in ("betas", "poses", "trans")):
+        betas, poses, trans = (np.asarray(d[k], np.float64) for k in ("betas", "poses", "trans"))
+        if betas.ndim != 1 or poses.shape[:1] != (len(joints),) or trans.shape != (len(joints), 3):
+            raise RunFilesError(path, f"'betas' (B,), 'poses' (T, 3K) and 'trans' (T, 3) for T = {len(joints)}, got "
+                                      f"{betas.shape}, {poses.shape} and {trans.shape}")
+        out["betas"], out["poses"], out["trans"] = betas, poses, trans
+        if "status" in d:
+            out["status"] = [str(x) for x in np.asarray(d["status"]).reshape(-1)]
     if "vertices" in d and "faces" in d:
         v, f = d["vertices"], d["faces"]
         if v.ndim != 3 or v.shape[0] != len(joints) or v.shape[2] != 3 or f.ndim != 2 or f.shape[1] != 3:

@@ -664,6 +664,22 @@ def _body_meshes(out: Path, seq, gt_body: bool):
 
         return from_gt
     body = read_body_npz(out / "body.npz")
+    if body is not None and "vertices" not in body and "poses" in body:
+        # the tracked parameters, posed with the run's model (run.json: body.model)
+        from .body.model import SMPLModel
+        from .run_files import read_run
+
+        info = (read_run(out) or {}).get("body") or {}
+        model = SMPLModel.from_name(str(info.get("model") or "builtin"))
+        where = {int(i): t for t, i in enumerate(body["frame_index"])}
+
+        def from_params(idx):
+            t = where.get(int(idx))
+            if t is None:
+                return None
+            return model.forward(body["betas"], body["poses"][t], body["trans"][t]).vertices, model.faces
+
+        return from_params
     if body is None or "vertices" not in body:
         return lambda idx: None
     where = {int(i): t for t, i in enumerate(body["frame_index"])}

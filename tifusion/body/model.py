@@ -8,6 +8,7 @@ results out, for scripts, tests and tools.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +52,8 @@ class SMPLModel:
 
         self.data = data.validate()
         self.fields = BodyModelFields(self.data)
+        #: where the model came from: "builtin", a resolved file path, or None (built from data)
+        self.source = None
 
     # ---- construction --------------------------------------------------------------------
     @classmethod
@@ -58,14 +61,18 @@ class SMPLModel:
         """Load ``.pkl`` (official SMPL, no chumpy needed), ``.npz`` (smplx layout) or ``.json``."""
         from .io import load_body_data
 
-        return cls(load_body_data(path))
+        m = cls(load_body_data(path))
+        m.source = str(Path(path).resolve())
+        return m
 
     @classmethod
     def builtin(cls) -> "SMPLModel":
         """The built-in CC0 body (MakeHuman-derived, 31 CMU-named joints, 10 shape components)."""
         from .io import load_builtin
 
-        return cls(load_builtin())
+        m = cls(load_builtin())
+        m.source = "builtin"
+        return m
 
     @classmethod
     def from_name(cls, name: str | os.PathLike) -> "SMPLModel":
