@@ -101,11 +101,16 @@ def test_ply_writer_round_trip():
 
 def test_bad_arguments_give_one_line_errors(run, tmp_path, capsys):
     _, seq, _ = run
+    bad_model = tmp_path / "bad_model.npz"
+    np.savez(bad_model, v_template=np.zeros((3, 3)))                  # no faces, weights, ...
     for argv, needle in (
             (["reconstruct", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")], "nowhere"),
             (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--config", str(tmp_path / "x.toml")], "x.toml"),
             (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--set", "warp.bogus=1"], "bogus"),
-            (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--frames", "3-5"], "--frames")):
+            (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--frames", "3-5"], "--frames"),
+            (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--model", str(tmp_path / "nobody.npz")],
+             "nobody.npz"),
+            (["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--model", str(bad_model)], "bad_model.npz")):
         assert cli.main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("tifusion: error:") and "\n" not in err and needle in err, err

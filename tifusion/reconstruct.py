@@ -205,13 +205,19 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
             raise ValueError(f"{name} must be a whole number of frames >= 0, not {v!r}")
     cfg = config or Config()
     use_body = not (model is None or (isinstance(model, str) and model.lower() == "none"))
-    body_model = None
+    body_model = body_data = None
     if use_body:
+        from .body.io import load_body_data, load_builtin
         from .body.model import SMPLModel
 
-        # read (and checked) before anything is written: a bad model file is a one-line error
-        body_model = model if isinstance(model, SMPLModel) else (
-            SMPLModel.builtin() if model == "builtin" else SMPLModel.load(model))
+        # read (and checked) before anything is written or Taichi starts: a bad model file is a
+        # one-line error; the model's fields are built once the runtime is up
+        if isinstance(model, SMPLModel):
+            body_model = model
+        elif str(model) == "builtin":
+            body_data, body_source = load_builtin(), "builtin"
+        else:
+            body_data, body_source = load_body_data(model), str(Path(model).resolve())
     if render:
         from .render import RenderUnavailable, vulkan_available
 
@@ -258,6 +264,9 @@ def reconstruct(sequence_path, out, config=None, *, arch: str = "auto", frames=N
         if use_body:
             from .reconstructor import Reconstructor
 
+            if body_model is None:
+                body_model = SMPLModel(body_data)
+                body_model.source = body_source
             engine = Reconstructor(cfg, body_model, seq.intrinsics)
         else:
             engine = SurfelFusion(cfg, seq.intrinsics)
