@@ -5,11 +5,14 @@
 
 Each motion's sequence is generated with the defaults of ``SynthOptions`` (garment, held object,
 floor, wall, Kinect noise, BODY_25 keypoints); ``walk`` is the CMU clip 131_01 read from
-``--mocap`` (skipped when absent). Each ``--modes`` entry is a ``Reconstructor.body_mode``
+``--mocap`` (skipped when absent); ``cut`` is the forced failure: 30 frames of the wave, 10
+frames of empty depth, then the person in another pose (the ``arms`` motion from its arms-up
+phase), reporting where the body was fitted again and the first frame back within 5 cm. Each ``--modes`` entry is a ``Reconstructor.body_mode``
 ("track": the body fitted to each frame warm-started from the last; "refine": the body refined
 on the fused live surfels; "track+refine": both). Per sequence and mode it prints the metrics of
 BodyFusionVicon (the mean over frames of the per-frame maximum joint error), the mean joint
-error, the worst frame's maximum (cm), the refits, and the fused model's surface error: the
+error, the worst frame's maximum (cm), the refits (over all joints, and again over the "core"
+joints: without the finger, thumb and toe ends, ``END_JOINTS``), and the fused model's surface error: the
 median distance of the final live surfels to the GT body mesh (mm; the garment and the held
 object sit off the body, so this includes their offsets).
 """
@@ -23,7 +26,54 @@ import time
 
 import numpy as np
 
+#: Joints at the ends of the hands and feet (finger, thumb and toe ends of the built-in skeleton):
+#: the "core" metrics leave them out, as a marker set on the wrists and ankles would.
+END_JOINTS = ("FingerBase", "HandFinger1", "Thumb", "ToeBase")
 DEFAULT_MOCAP = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "cmu_scaled_131_01.bvh"
+
+
+def make_cut_sequence(out, first, second, before: int, gap: int, after: int, second_start: int):
+    """A sequence with a cut: ``before`` frames of the sequence folder ``first``, ``gap`` frames of
+    empty depth (no person), then ``after`` frames of ``second`` from its frame ``second_start``
+    (the person back in another pose). Same camera for both. gt.npz joints are NaN in the gap."""
+    import shutil
+
+    import cv2
+
+    out = pathlib.Path(out)
+    if (out / "gt.npz").is_file():
+        return out
+    for sub in ("depth", "color", "mask", "keypoints"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    shutil.copy(pathlib.Path(first) / "intrinsics.json", out / "intrinsics.json")
+    g1, g2 = (dict(np.load(pathlib.Path(d) / "gt.npz")) for d in (first, second))
+    plan = [(first, t) for t in range(before)] + [(None, None)] * gap + \
+           [(second, second_start + t) for t in range(after)]
+    joints, poses, trans = [], [], []
+    for idx, (src, t) in enumerate(plan):
+        name = f"{idx:06d}"
+        if src is None:
+            depth = cv2.imread(str(pathlib.Path(first) / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(out / "depth" / f"{name}.png"), np.zeros_like(depth))
+            joints.append(np.full_like(g1["joints"][0], np.nan))
+            poses.append(np.full_like(g1["poses"][0], np.nan))
+            trans.append(np.full(3, np.nan))
+            continue
+        src = pathlib.Path(src)
+        for sub, ext in (("depth", "png"), ("color", "png"), ("mask", "png"), ("keypoints", "json")):
+            f = src / sub / f"{t:06d}.{ext}"
+            if f.is_file():
+                shutil.copy(f, out / sub / f"{name}.{ext}")
+        g = g1 if src == pathlib.Path(first) else g2
+        joints.append(g["joints"][t])
+        poses.append(g["poses"][t])
+        trans.append(g["trans"][t])
+    gt = {k: v for k, v in g1.items() if k not in ("joints", "poses", "trans", "frame_index", "surface_points",
+                                                   "object_pose")}
+    gt.update(joints=np.array(joints), poses=np.array(poses), trans=np.array(trans),
+              frame_index=np.arange(len(plan)))
+    np.savez(out / "gt.npz", **gt)
+    return out
 
 
 def main(argv=None):
@@ -55,6 +105,39 @@ def main(argv=None):
     rows = []
     for motion in args.motions.split(","):
         opts = dict(frames=args.frames, width=w, height=h, fx=525.0 * w / 640, fy=525.0 * h / 480)
+        if motion == "cut":
+            # 30 frames of the wave, 10 empty frames, then the arms sequence from its arms-up phase
+            parts = {}
+            for name, m in (("wave", "wave"), ("arms", "arms")):
+                pp = work / f"cut_part_{name}_{w}x{h}"
+                if not (pp / "gt.npz").is_file():
+                    generate(pp, SynthOptions(frames=90, width=w, height=h, fx=525.0 * w / 640,
+                                              fy=525.0 * h / 480, motion=m), model=body, progress=False)
+                parts[name] = pp
+            path = make_cut_sequence(work / f"cut_{w}x{h}", parts["wave"], parts["arms"], before=30, gap=10,
+                                     after=30, second_start=60)
+            seq = open_sequence(path)
+            gt = seq.gt()
+            r = Reconstructor(Config(), body, seq.intrinsics)
+            try:
+                r.run(seq)
+                arr = r.body_arrays()
+            finally:
+                r.release()
+            where = {int(i): t for t, i in enumerate(gt["frame_index"])}
+            back = 40                                          # the first frame with the person again
+            rec = {int(f): (str(st), float(100 * np.linalg.norm(j - gt["joints"][where[int(f)]], axis=1).mean()))
+                   for f, st, j in zip(arr["frames"], arr["status"], arr["joints"]) if np.isfinite(
+                       gt["joints"][where[int(f)]]).all()}
+            refit = [f for f in sorted(rec) if f >= back and rec[f][0] == "reinitialised"]
+            ok = [f for f in sorted(rec) if f >= back and rec[f][1] <= 5.0]
+            row = {"motion": "cut", "mode": "track", "return_frame": back,
+                   "refit_at": refit[0] if refit else None, "first_within_5cm": ok[0] if ok else None,
+                   "errors_after_return_cm": [round(rec[f][1], 2) for f in sorted(rec) if back <= f < back + 10],
+                   "status_after_return": [rec[f][0] for f in sorted(rec) if back <= f < back + 10]}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            continue
         if motion == "walk":
             if not pathlib.Path(args.mocap).is_file():
                 print(f"walk: no clip at {args.mocap}: skipped", file=sys.stderr)
@@ -84,9 +167,14 @@ def main(argv=None):
             gt_body = body.forward(gt["betas"], gt["poses"][t_last], gt["trans"][t_last])
             sample = live[:: max(1, len(live) // 2000)]
             surf = 1e3 * point_mesh_distance(sample, gt_body.vertices.astype(np.float64), body.faces)
+            core = np.array([not any(n.endswith(e) for e in END_JOINTS) for n in body.joint_names])
+            ec = err[:, core]
             row = {"motion": motion, "mode": mode, "frames": int(len(idx)),
                    "mean_of_max_cm": float(err.max(1).mean()), "mean_cm": float(err.mean()),
                    "worst_max_cm": float(err.max()), "frames_over_10cm": int((err.max(1) > 10.0).sum()),
+                   "core_mean_of_max_cm": float(ec.max(1).mean()), "core_mean_cm": float(ec.mean()),
+                   "core_worst_max_cm": float(ec.max()), "core_frames_over_10cm": int((ec.max(1) > 10.0).sum()),
+                   "worst_joint": str(body.joint_names[int(np.argmax(err.max(0)))]),
                    "refits": int(sum(1 for s in arr["status"][1:] if s == "reinitialised")),
                    "surface_median_mm": float(np.median(surf)), "s_per_frame": wall / max(len(idx), 1)}
             rows.append(row)
@@ -94,11 +182,17 @@ def main(argv=None):
     print(f"\nbody tracking — {ti.lang.impl.current_cfg().arch}, {time.strftime('%Y-%m-%d')}, "
           f"{args.frames} frames {w}x{h}")
     print(f"{'motion':8s} {'mode':13s} {'mean max cm':>11s} {'mean cm':>8s} {'worst cm':>9s} {'>10cm':>6s} "
-          f"{'refits':>6s} {'surf mm':>8s} {'s/frame':>8s}")
+          f"{'refits':>6s} {'surf mm':>8s} {'s/frame':>8s}   core: {'mean max':>8s} {'mean':>6s} {'worst':>6s} "
+          f"{'>10cm':>6s}")
     for r in rows:
+        if r["motion"] == "cut":
+            print(f"cut      person back at frame {r['return_frame']}: refitted at {r['refit_at']}, first frame "
+                  f"within 5 cm mean {r['first_within_5cm']}; errors {r['errors_after_return_cm']}")
+            continue
         print(f"{r['motion']:8s} {r['mode']:13s} {r['mean_of_max_cm']:11.2f} {r['mean_cm']:8.2f} "
               f"{r['worst_max_cm']:9.2f} {r['frames_over_10cm']:6d} {r['refits']:6d} "
-              f"{r['surface_median_mm']:8.2f} {r['s_per_frame']:8.2f}")
+              f"{r['surface_median_mm']:8.2f} {r['s_per_frame']:8.2f}         {r['core_mean_of_max_cm']:8.2f} "
+              f"{r['core_mean_cm']:6.2f} {r['core_worst_max_cm']:6.2f} {r['core_frames_over_10cm']:6d}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(rows, indent=1))
 
