@@ -169,6 +169,10 @@ class BodyFitOptions:
     """Weight of ``track``'s temporal rows θ_j − θ_j(previous frame) per non-root joint, m² per
     rad² (they take the place of the small-rotation rows): a limb the camera stops seeing stays
     where it was instead of following stray points."""
+    track_prediction: float = 0.7
+    """Unitless, in [0, 1.5]. ``track`` with the frame before the last: the warm start (and the
+    temporal rows' target) is the last body moved on by this fraction of its last frame-to-frame
+    motion (per joint, R = (R₁ R₀ᵀ)^a R₁; translation t₁ + a (t₁ − t₀)); 0 starts at the last body."""
     track_shape: bool = False
     """``track`` moves β too; off: β is held within a frame (it is refined after fusion)."""
 
@@ -189,6 +193,8 @@ class BodyFitOptions:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"BodyFitOptions.{name} must be finite and > 0, not {v!r}")
+        if not (math.isfinite(self.track_prediction) and 0.0 <= self.track_prediction <= 1.5):
+            raise ValueError(f"BodyFitOptions.track_prediction must be in [0, 1.5], not {self.track_prediction!r}")
         for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_keypoints_fine", "w_joint_limit",
                      "w_small_rotation", "w_shape", "keypoint_min_confidence", "pelvis_behind",
                      "w_track_temporal"):
@@ -670,19 +676,41 @@ class BodyFitter:
                              trans=x[3 * K + B:].copy(), residual=float(e), hypothesis=chosen,
                              residuals=dict(results), points=self.num_points)
 
-    def track(self, frame, previous, keypoints=None, use_mask=None, iterations=None) -> BodyFitResult:
+    def predict(self, previous, before) -> np.ndarray:
+        """x (U,) one frame on from ``before`` → ``previous`` (each x = (θ, β, t)): every joint's
+        rotation and the translation moved on by ``track_prediction`` of their last motion
+        (rotations composed, not axis-angle vectors extrapolated); β as in ``previous``."""
+        from scipy.spatial.transform import Rotation
+
+        a = float(self.options.track_prediction)
+        x1 = np.asarray(previous, np.float64).reshape(-1).copy()
+        if a == 0.0 or before is None:
+            return x1
+        x0 = np.asarray(before, np.float64).reshape(-1)
+        K, B = self.K, self.B
+        r1 = Rotation.from_rotvec(x1[: 3 * K].reshape(K, 3))
+        r0 = Rotation.from_rotvec(x0[: 3 * K].reshape(K, 3))
+        x1[: 3 * K] = (Rotation.from_rotvec(a * (r1 * r0.inv()).as_rotvec()) * r1).as_rotvec().reshape(-1)
+        x1[3 * K + B:] += a * (x1[3 * K + B:] - x0[3 * K + B:])
+        return x1
+
+    def track(self, frame, previous, keypoints=None, use_mask=None, iterations=None, before=None) -> BodyFitResult:
         """The body in a preprocessed ``frame``, warm-started from the previous frame's.
 
         ``previous``: x (U,) = (θ (3K), β (B), t (3)) of the last frame (``BodyFitResult``'s
         pose, betas, trans stacked). One LM stage of ``track_iterations`` (or ``iterations``)
         over θ and t (β too with ``track_shape``) on the objective of ``fit``, its robust scale
         falling from ``track_sigma_start`` to ``sigma_end``; keypoints, when given, weigh
-        ``w_keypoints_fine``. ``residual`` is the objective at ``sigma_end`` (comparable with
-        ``fit``'s). Raises ValueError as ``prepare`` does (no person in the frame)."""
+        ``w_keypoints_fine``. ``before``: x of the frame before ``previous`` (None: none), for the
+        constant-velocity start of ``predict``. ``residual`` is the objective at ``sigma_end``
+        (comparable with ``fit``'s). Raises ValueError as ``prepare`` does (no person in the
+        frame), or on a malformed ``previous`` / ``before``."""
         o = self.options
         x0 = np.asarray(previous, np.float64).reshape(-1)
-        if x0.shape != (self.U,) or not np.all(np.isfinite(x0)):
-            raise ValueError(f"BodyFitter.track: previous must be {self.U} finite values (θ, β, t)")
+        for name, v in (("previous", x0), ("before", before)):
+            if v is not None and (np.shape(v) != (self.U,) or not np.all(np.isfinite(v))):
+                raise ValueError(f"BodyFitter.track: {name} must be {self.U} finite values (θ, β, t)")
+        x0 = self.predict(x0, before)
         n = int(o.track_iterations if iterations is None else iterations)
         self.prepare(frame, use_mask=use_mask, keypoints=keypoints)
         K = self.K

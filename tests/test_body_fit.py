@@ -341,3 +341,26 @@ def test_fit_from_a_warm_start(waving, fitter, model):
     assert ("previous", 0.0) in res.residuals and res.residuals[res.hypothesis] == res.residual
     joints = model.forward(res.betas, res.pose, res.trans).joints
     assert np.linalg.norm(joints - gt["joints"][2], axis=1).mean() <= TRACK_ERR
+
+
+def test_prediction_continues_the_last_motion(fitter):
+    """predict: each joint turned on by track_prediction of its last turn (same axis: angles add
+    linearly), the translation likewise, β as the last frame's; no prediction without before."""
+    K, B = fitter.K, fitter.B
+    a = fitter.options.track_prediction
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(K, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    ang0, ang1 = rng.uniform(-1.0, 1.0, K), rng.uniform(-1.0, 1.0, K)
+    x0 = np.r_[(axes * ang0[:, None]).ravel(), rng.normal(size=B), rng.normal(size=3)]
+    x1 = np.r_[(axes * ang1[:, None]).ravel(), rng.normal(size=B), rng.normal(size=3)]
+    xp = fitter.predict(x1, x0)
+    want = ang1 + a * (ang1 - ang0)
+    # compare rotations (axis-angle is unique only up to 2π wraps): rotate a probe vector
+    from scipy.spatial.transform import Rotation
+    got_r = Rotation.from_rotvec(xp[: 3 * K].reshape(K, 3))
+    want_r = Rotation.from_rotvec(axes * want[:, None])
+    assert (got_r.inv() * want_r).magnitude().max() < 1e-9
+    np.testing.assert_allclose(xp[3 * K + B:], x1[3 * K + B:] + a * (x1[3 * K + B:] - x0[3 * K + B:]), atol=1e-12)
+    np.testing.assert_array_equal(xp[3 * K: 3 * K + B], x1[3 * K: 3 * K + B])
+    np.testing.assert_array_equal(fitter.predict(x1, None), x1)

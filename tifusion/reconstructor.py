@@ -11,7 +11,8 @@ step with the fused surface:
    vertices);
 2. every later frame (``body_mode``, default "track"): θ and the root translation are fitted
    to the frame's person points warm-started from the last frame (``BodyFitter.track``: the
-   first-frame objective, one LM stage, β held, temporal rows holding unseen limbs); "refine"
+   first-frame objective, one LM stage, β held, started at a constant-velocity prediction,
+   temporal rows holding unseen limbs); "refine"
    instead refines β, θ and t against the fused live on-body surfels (``solvers.body_refine``,
    E_shape), and "track+refine" does both. The rows fusion appended are bound to the body;
    after a reinitialisation of the surfel model every surfel is bound again.
@@ -107,6 +108,7 @@ class Reconstructor:
         self.refit_factor = float(refit_factor)
         self.last_body_residual = None
         self._residuals = []
+        self._x_before = None           # x of the frame before the last tracked one (the prediction)
         self.body_records = []
         #: (β (B,), θ (3K,), t (3,)) of the last fitted or refined body, float64, or None.
         self.body_params = None
@@ -160,6 +162,7 @@ class Reconstructor:
         d["body"] = {"use_body": self.use_body, "mode": self.body_mode, "params": params,
                      "records": [dict(r) for r in self.body_records],
                      "residuals": [float(v) for v in self._residuals],
+                     "x_before": None if self._x_before is None else np.asarray(self._x_before, np.float64),
                      "last_residual": None if self.last_body_residual is None else float(self.last_body_residual)}
         return d
 
@@ -197,6 +200,8 @@ class Reconstructor:
             np.asarray(params["trans"], np.float64))
         self.body_records = [dict(r) for r in body.get("records", [])]
         self._residuals = [float(v) for v in body.get("residuals", [])]
+        xb = body.get("x_before")
+        self._x_before = None if xb is None else np.asarray(xb, np.float64)
         self.last_body_residual = body.get("last_residual")
         if self.use_body and self.body_params is not None:
             self.model.forward(*self.body_params)          # the body fields posed as saved
@@ -260,6 +265,7 @@ class Reconstructor:
         self.model.forward(*self.body_params)
         self.last_body_residual = res.residual
         self._residuals = []
+        self._x_before = None
         log.info("frame %s: body fitted again (%s); objective %.4g from the %s start",
                  getattr(frame, "index", "?"), why, res.residual, res.hypothesis)
         return STATUS_REINITIALISED
@@ -278,9 +284,11 @@ class Reconstructor:
                 return self._refit(frame, "the person was out of view")
             kp = getattr(frame, "keypoints", None)
             try:
-                res = self._fitter.track(self.engine.frame, self._x(self.body_params), keypoints=kp)
+                res = self._fitter.track(self.engine.frame, self._x(self.body_params), keypoints=kp,
+                                         before=self._x_before)
             except ValueError as exc:              # too few person points: the body stays as it was
                 log.warning("frame %s: body not tracked: %s", getattr(frame, "index", "?"), exc)
+                self._x_before = None
                 return STATUS_SKIPPED
             self.last_body_residual = res.residual
             window = self._residuals[-REFIT_WINDOW:]
@@ -288,6 +296,7 @@ class Reconstructor:
                 return self._refit(frame, f"tracking objective {res.residual:.3g} above {self.refit_factor:g}× "
                                           f"the recent median {float(np.median(window)):.3g}")
             self._residuals.append(res.residual)
+            self._x_before = self._x(self.body_params)
             b, p, tr = res.betas, res.pose, res.trans
             self.model.forward(b, p, tr)
         if mode in ("refine", "track+refine"):
@@ -316,6 +325,7 @@ class Reconstructor:
             return info
         t0 = time.perf_counter()
         if "skipped" in info:
+            self._x_before = None
             if self.body_params is not None:
                 self._record(frame, STATUS_SKIPPED, 0.0)
             info["body_status"] = STATUS_SKIPPED
