@@ -75,6 +75,7 @@ def main(argv=None):
     ap.add_argument("--no-profile", action="store_true", help="no per-stage syncs on any frame")
     ap.add_argument("--synced-only", action="store_true",
                     help="sync every frame's stages (default: every other frame runs unsynced)")
+    ap.add_argument("--progress", action="store_true", help="print each frame's time as it ends")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -117,8 +118,12 @@ def main(argv=None):
         fusion.profile = not plain
         counter.launches = counter.reads = 0
         counter.on = True
+        t_frame = time.perf_counter()
         info = fusion.process(fr)
         counter.on = False
+        if args.progress:
+            print(f"frame {i}: {1e3 * (time.perf_counter() - t_frame):.1f} ms, surfels {info.get('surfels')}",
+                  flush=True)
         if i >= args.warmup:
             (unsynced if plain else rows).append(info)
             launches.append(counter.launches)

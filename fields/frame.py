@@ -161,6 +161,8 @@ class Frame:
 
         #: Python-side bookkeeping (never read by a kernel): True once intrinsics were written.
         self.intrinsics_set = False
+        self.host_intrinsics = None
+        self.host_has_mask = None
 
         self.index_map.fill(-1)
         self.frame_index[None] = -1
@@ -189,6 +191,8 @@ class Frame:
             raise ValueError(f"Frame.set_intrinsics: depth_min {lo} must be below depth_max {hi}")
         self._kernel_set_camera(k[0], k[1], k[2], k[3], lo, hi)
         self.intrinsics_set = True
+        #: (fx, fy, cx, cy) pixels as written, for host code that must not read the device.
+        self.host_intrinsics = tuple(k)
 
     @ti.kernel
     def _kernel_set_camera(self, fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32,
@@ -243,6 +247,8 @@ class Frame:
         if frame_index is not None and index < 0:
             raise ValueError(f"Frame.upload: frame_index must be >= 0, not {frame_index}")
         self._kernel_upload(depth_np, color_np, mask_np, int(has_color), int(has_mask), index)
+        #: the last upload carried a mask (the host's copy of ``has_mask``).
+        self.host_has_mask = has_mask
 
     @ti.kernel
     def _kernel_upload(self, depth: ti.types.ndarray(dtype=ti.f32, ndim=2),

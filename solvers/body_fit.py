@@ -76,7 +76,7 @@ from scipy.spatial.transform import Rotation
 from tifusion.fields.frame import PIXEL_SURFEL
 
 from .body_prior import pose_prior_arrays
-from .dense_cholesky import ti_masked_cholesky_solve
+from .dense_cholesky import SOLVE_BLOCK, block_solve_available, ti_block_masked_cholesky_solve, ti_masked_cholesky_solve
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions
 from .lbs import lbs_forward, lbs_jacobian, params_from_vector
@@ -103,6 +103,8 @@ POSES = {
 #: The relaxed standing pose the small-rotation prior pulls towards (a hidden limb settles there).
 RELAXED_POSE = "down"
 
+#: row lanes of the normal equations' partial sums.
+NE_LANES = 32
 _LANES = 256
 _MIN_Z = 0.05          # metres: body points nearer the camera plane are not projected
 
@@ -298,7 +300,8 @@ class BodyFitter:
     """
 
     def __init__(self, model, height: int, width: int, options: BodyFitOptions | None = None,
-                 segmentation: SegmentationOptions | None = None, keypoint_map=None):
+                 segmentation: SegmentationOptions | None = None, keypoint_map=None,
+                 block_solve: bool | None = None):
         self.model = model
         self.body = model.fields
         self.options = (options or BodyFitOptions()).validate()
@@ -369,8 +372,9 @@ class BodyFitter:
         #: (H,) i32 per-row point counts and offsets of the compaction.
         self.row_count = ti.field(ti.i32, shape=self.height)
         self.row_offset = ti.field(ti.i32, shape=self.height)
-        #: 0-D vec4 f32: (centroid xyz metres, count) of the points kept.
-        self.stats = ti.Vector.field(4, ti.f32, shape=())
+        #: 0-D vec5 f32: (centroid xyz metres, count kept, person pixels at the stride) — one read.
+        self.stats = ti.Vector.field(5, ti.f32, shape=())
+        self._stride = int(self.options.data_stride_px)     # the last frame's stride
         self._lane_v = ti.Vector.field(4, ti.f64, shape=_LANES)
         #: (25,) vec3 f32 observed keypoints (u, v pixels, confidence).
         self.kp_obs = ti.Vector.field(3, ti.f32, shape=25)
@@ -394,12 +398,18 @@ class BodyFitter:
         self.A = ti.field(ti.f64, shape=(U, U))
         self.g = ti.field(ti.f64, shape=U)
         self.L = ti.field(ti.f64, shape=(U, U))
+        #: (U(U+1)/2 · NE_LANES,) / (U · NE_LANES,) f64: per-lane partial sums of A and g.
+        self.A_part = ti.field(ti.f64, shape=self.n_pairs * NE_LANES)
+        self.g_part = ti.field(ti.f64, shape=U * NE_LANES)
         self.delta = ti.field(ti.f64, shape=U)
         #: 0-D f64: λ, E(x_cur), E(x_trial); i32: the solve succeeded, steps accepted.
         self.lam = ti.field(ti.f64, shape=())
         self.e_cur = ti.field(ti.f64, shape=())
         self.e_trial = ti.field(ti.f64, shape=())
         self.solve_ok = ti.field(ti.i32, shape=())
+        self.solve_flag = ti.field(ti.i32, shape=())
+        #: the normal equations are solved by one thread block (CUDA) instead of one thread.
+        self.block_solve = block_solve_available() if block_solve is None else bool(block_solve)
         self.accepted = ti.field(ti.i32, shape=())
         self._lane_e = ti.field(ti.f64, shape=_LANES)
         #: (U + 2,) f64: x_cur, E, accepted steps — the one read per stage.
@@ -423,7 +433,8 @@ class BodyFitter:
         if (frame.height, frame.width) != (self.height, self.width):
             raise ValueError(f"BodyFitter: frame is {frame.width}x{frame.height}, fitter {self.width}x{self.height}")
         if use_mask is None:
-            use_mask = bool(frame.has_mask[None])
+            host = getattr(frame, "host_has_mask", None)       # the upload's flag, kept on the host
+            use_mask = bool(frame.has_mask[None]) if host is None else bool(host)
         if use_mask:
             self._kernel_copy_mask(frame)
         else:
@@ -439,14 +450,28 @@ class BodyFitter:
                 raise ValueError("keypoints: holds NaN or infinite values")
             kp = kp.astype(np.float32)
         self.kp_obs.from_numpy(kp)
-        stride = int(o.data_stride_px)
+        # The smallest stride (from data_stride_px up) whose points fit P_cap, searched from
+        # the last frame's: up while they do not fit, down while the next smaller one may.
+        s0 = int(o.data_stride_px)
+        stride = max(self._stride, s0)
+        tried = {}
         while True:
             self._kernel_collect(frame, stride)
             st = self.stats.to_numpy()
-            n = int(self.n_points[None])
-            if n <= self.P_cap:
-                break
-            stride += 1
+            n = int(round(float(st[4])))
+            tried[stride] = n
+            if n > self.P_cap:
+                stride += 1
+                continue
+            down = stride - 1
+            if down >= s0 and down not in tried and n * (stride / down) ** 2 <= 1.3 * self.P_cap:
+                stride = down
+                continue
+            if down >= s0 and tried.get(down, self.P_cap + 1) <= self.P_cap:
+                stride = down            # happens only for non-monotone counts: take the smaller one
+                continue
+            break
+        self._stride = stride
         if n < o.min_points:
             raise ValueError(f"frame: only {n} person points (need {o.min_points}): no person in the "
                              "depth frame, or the mask / segmentation is empty")
@@ -454,7 +479,8 @@ class BodyFitter:
             raise ValueError("frame: the person points hold NaN or infinite values")
         self.centroid = st[:3].astype(np.float64)
         self.num_points = n
-        fx = float(frame.intrinsics[None][0])
+        host_k = getattr(frame, "host_intrinsics", None)      # kept on the host by set_intrinsics
+        fx = float(frame.intrinsics[None][0]) if host_k is None else float(host_k[0])
         self._kp_scale = float(self.centroid[2]) / fx
         return n
 
@@ -783,7 +809,8 @@ class BodyFitter:
             for lane in range(_LANES):
                 acc += self._lane_v[lane]
             m = ti.max(acc[3], 1.0)
-            self.stats[None] = ti.Vector([acc[0] / m, acc[1] / m, acc[2] / m, acc[3]], dt=ti.f32)
+            self.stats[None] = ti.Vector([acc[0] / m, acc[1] / m, acc[2] / m, acc[3],
+                                          ti.cast(self.n_points[None], ti.f64)], dt=ti.f32)
 
     @ti.func
     def _func_gm(self, r, sigma):
@@ -982,42 +1009,114 @@ class BodyFitter:
 
     @ti.kernel
     def _kernel_normal_equations(self, n_pts: ti.i32):
-        """JᵀWJ and JᵀWr over the live rows: the n_pts point rows, then every row from P_cap on."""
+        """JᵀWJ and JᵀWr over the live rows: the n_pts point rows, then every row from P_cap on.
+
+        On CUDA each (pair, lane) thread sums every ``NE_LANES``-th live row (a warp reads
+        consecutive rows of two Jacobian columns), then one thread per pair adds its lanes; on
+        the CPU one thread per pair runs down the contiguous rows (cache-friendly there). Float64
+        sums in registers, no atomics."""
         P = ti.static(self.P_cap)
         R = ti.static(self.R)
-        for p in range(self.n_pairs):
-            a = self.pair_a[p]
-            b = self.pair_b[p]
-            acc = ti.cast(0.0, ti.f64)
-            if self.active[a] != 0 and self.active[b] != 0:
-                for r in range(n_pts):
-                    acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
-                for r in range(P, R):
-                    acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
-            self.A[a, b] = acc
-            self.A[b, a] = acc
-        for a in range(self.U):
-            acc = ti.cast(0.0, ti.f64)
-            if self.active[a] != 0:
-                for r in range(n_pts):
-                    acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
-                for r in range(P, R):
-                    acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
-            self.g[a] = acc
+        L = ti.static(NE_LANES)
+        n_live = n_pts + (R - P)
+        steps = (n_live + L - 1) // L
+        if ti.static(not self.block_solve):
+            for p in range(self.n_pairs):
+                a = self.pair_a[p]
+                b = self.pair_b[p]
+                acc = ti.cast(0.0, ti.f64)
+                if self.active[a] != 0 and self.active[b] != 0:
+                    for r in range(n_pts):
+                        acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
+                    for r in range(P, R):
+                        acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
+                self.A[a, b] = acc
+                self.A[b, a] = acc
+            for a in range(self.U):
+                acc = ti.cast(0.0, ti.f64)
+                if self.active[a] != 0:
+                    for r in range(n_pts):
+                        acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
+                    for r in range(P, R):
+                        acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
+                self.g[a] = acc
+        else:
+            for t in range(self.n_pairs * L):
+                p = t // L
+                lane = t % L
+                a = self.pair_a[p]
+                b = self.pair_b[p]
+                acc = ti.cast(0.0, ti.f64)
+                if self.active[a] != 0 and self.active[b] != 0:
+                    for s in range(steps):
+                        k = lane + s * L
+                        if k < n_live:
+                            r = k
+                            if k >= n_pts:
+                                r = P + (k - n_pts)
+                            w = self.wgt[r]
+                            if w != 0.0:
+                                acc += ti.cast(w * self.jac[a, r] * self.jac[b, r], ti.f64)
+                self.A_part[t] = acc
+            for t in range(self.U * L):
+                a = t // L
+                lane = t % L
+                acc = ti.cast(0.0, ti.f64)
+                if self.active[a] != 0:
+                    for s in range(steps):
+                        k = lane + s * L
+                        if k < n_live:
+                            r = k
+                            if k >= n_pts:
+                                r = P + (k - n_pts)
+                            w = self.wgt[r]
+                            if w != 0.0:
+                                acc += ti.cast(w * self.jac[a, r] * self.res[r], ti.f64)
+                self.g_part[t] = acc
+            for p in range(self.n_pairs):
+                a = self.pair_a[p]
+                b = self.pair_b[p]
+                acc = ti.cast(0.0, ti.f64)
+                for lane in range(L):
+                    acc += self.A_part[p * L + lane]
+                self.A[a, b] = acc
+                self.A[b, a] = acc
+            for a in range(self.U):
+                acc = ti.cast(0.0, ti.f64)
+                for lane in range(L):
+                    acc += self.g_part[a * L + lane]
+                self.g[a] = acc
 
     @ti.kernel
     def _kernel_solve(self):
-        """Damped Cholesky solve of (A + λ diag(A)) δ = −g in one thread (see the module doc)."""
+        """Damped Cholesky solve of (A + λ diag(A)) δ = −g: by one CUDA thread block on the GPU,
+        in one thread on the CPU (``solvers.dense_cholesky``)."""
         U = ti.static(self.U)
-        for _ in range(1):
-            lam = self.lam[None]
-            ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam, 0.0, 1e-12)
-            for i in range(U):
-                step = ti.cast(0.0, ti.f64)
-                if ok == 1 and self.active[i] != 0:
-                    step = self.delta[i]
-                self.x_trial[i] = self.x_cur[i] + step
-            self.solve_ok[None] = ok
+        if ti.static(self.block_solve):
+            ti.loop_config(block_dim=SOLVE_BLOCK)
+            for t in range(SOLVE_BLOCK):
+                lam = self.lam[None]
+                ok = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, self.A, self.g, self.active, self.L,
+                                                    self.delta, U, lam, 0.0, 1e-12, self.solve_flag)
+                i = t
+                while i < U:
+                    step = ti.cast(0.0, ti.f64)
+                    if ok == 1 and self.active[i] != 0:
+                        step = self.delta[i]
+                    self.x_trial[i] = self.x_cur[i] + step
+                    i += SOLVE_BLOCK
+                if t == 0:
+                    self.solve_ok[None] = ok
+        else:
+            for _ in range(1):
+                lam = self.lam[None]
+                ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam, 0.0, 1e-12)
+                for i in range(U):
+                    step = ti.cast(0.0, ti.f64)
+                    if ok == 1 and self.active[i] != 0:
+                        step = self.delta[i]
+                    self.x_trial[i] = self.x_cur[i] + step
+                self.solve_ok[None] = ok
 
     @ti.kernel
     def _kernel_accept(self):

@@ -60,7 +60,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .dense_cholesky import ti_masked_cholesky_solve
+from .dense_cholesky import SOLVE_BLOCK, block_solve_available, ti_block_masked_cholesky_solve, ti_masked_cholesky_solve
 from .knn import K_NEIGHBOURS, BodyKNN, KNNOptions, KNNOutputs
 from .lbs import lbs_forward, lbs_jacobian, params_from_vector
 
@@ -298,6 +298,9 @@ class BodyRefiner:
         #: 0-D i32: the solve succeeded; a trial of this iteration was taken (and which, −1 none);
         #: iterations with a taken step.
         self.solve_ok = ti.field(ti.i32, shape=())
+        self.solve_flag = ti.field(ti.i32, shape=())
+        #: the normal equations are solved by one thread block (CUDA) instead of one thread.
+        self.block_solve = block_solve_available()
         self.taken = ti.field(ti.i32, shape=())
         self.accepted = ti.field(ti.i32, shape=())
         #: (iterations + 1,) f64: E at the start and after each iteration.
@@ -705,17 +708,31 @@ class BodyRefiner:
 
     @ti.kernel
     def _kernel_solve(self, it: ti.i32):
-        """(A + λ (diag A + ε)) δ = −g by a dense float64 Cholesky in one thread."""
+        """(A + λ (diag A + ε)) δ = −g by a dense float64 Cholesky: one CUDA thread block on the
+        GPU, one thread on the CPU (``solvers.dense_cholesky``)."""
         U = ti.static(self.U)
-        for _ in range(1):
-            if it == 0:
-                self.e_hist[0] = self.e_cur[None]
-                self.pairs_initial[None] = self.pairs_cur[None]
-            lam = self.lam[None]
-            ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam,
-                                          _DIAG_FLOOR, 0.0)
-            self.solve_ok[None] = ok
-            self.taken[None] = -1
+        if ti.static(self.block_solve):
+            ti.loop_config(block_dim=SOLVE_BLOCK)
+            for t in range(SOLVE_BLOCK):
+                lam = self.lam[None]
+                ok = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, self.A, self.g, self.active, self.L,
+                                                    self.delta, U, lam, _DIAG_FLOOR, 0.0, self.solve_flag)
+                if t == 0:
+                    if it == 0:
+                        self.e_hist[0] = self.e_cur[None]
+                        self.pairs_initial[None] = self.pairs_cur[None]
+                    self.solve_ok[None] = ok
+                    self.taken[None] = -1
+        else:
+            for _ in range(1):
+                if it == 0:
+                    self.e_hist[0] = self.e_cur[None]
+                    self.pairs_initial[None] = self.pairs_cur[None]
+                lam = self.lam[None]
+                ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam,
+                                              _DIAG_FLOOR, 0.0)
+                self.solve_ok[None] = ok
+                self.taken[None] = -1
 
     @ti.kernel
     def _kernel_trial(self, alpha: ti.f64):

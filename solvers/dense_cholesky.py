@@ -2,13 +2,27 @@
 
 The body fit and the body refinement both solve (A + λ(diag A + floor) + ε) δ = −g over a few
 dozen to ~110 unknowns (pose, shape, translation), with some unknowns held (``active`` = 0:
-their rows and columns are replaced by the identity, their step is 0). At that size one thread
-is the cheapest way on any backend: a Cholesky of U³/6 ≈ 2·10⁵ multiply-adds, no launch per
-column and no host round trip.
+their rows and columns are replaced by the identity, their step is 0). Two versions, both with
+no launch per column and no host round trip:
+
+- ``ti_masked_cholesky_solve``: one thread (the CPU backend's; there a serial Cholesky of
+  U³/6 ≈ 2·10⁵ multiply-adds takes well under a millisecond);
+- ``ti_block_masked_cholesky_solve``: the threads of one CUDA thread block, a right-looking
+  Cholesky with a block barrier between the column steps (on a GPU a single thread's chain of
+  dependent memory accesses took milliseconds per solve: measured on an H200, 2026-12-19).
 """
 
 import numpy as np
 import taichi as ti
+from taichi.lang import impl as _ti_impl
+
+#: threads of the block that runs ``ti_block_masked_cholesky_solve``.
+SOLVE_BLOCK = 128
+
+
+def block_solve_available() -> bool:
+    """True where ``ti_block_masked_cholesky_solve`` compiles (the CUDA backend)."""
+    return _ti_impl.current_cfg().arch == ti.cuda
 
 
 @ti.func
@@ -63,6 +77,102 @@ def ti_masked_cholesky_solve(A: ti.template(), g: ti.template(), active: ti.temp
     else:
         for i in range(U):
             delta[i] = 0.0
+    return ok
+
+
+@ti.func
+def _block_sync():
+    ti.simt.block.sync()
+
+
+@ti.func
+def ti_block_masked_cholesky_solve(t, BD: ti.template(), A: ti.template(), g: ti.template(),
+                                   active: ti.template(), L: ti.template(), delta: ti.template(),
+                                   U: ti.template(), lam, floor, eps, flag: ti.template()):
+    """``ti_masked_cholesky_solve`` by the ``BD`` threads of one CUDA thread block (CUDA only).
+
+    Call it from every thread ``t`` = 0..BD−1 of a ``for t in range(BD)`` loop placed under
+    ``ti.loop_config(block_dim=BD)`` (one block): all threads reach the same barriers. ``flag`` is
+    a 0-D i32 field (the pivots' verdict, shared by the block). Same fields, same system, same
+    result and return value as the serial version (to float64 rounding: the order of the
+    subtractions differs).
+    """
+    i0 = t
+    while i0 < U * U:
+        a = i0 // U
+        b = i0 % U
+        m = A[a, b]
+        if active[a] == 0 or active[b] == 0:
+            m = 0.0
+            if a == b:
+                m = 1.0
+        elif a == b:
+            m = m + lam * (m + floor) + eps
+        L[a, b] = m
+        i0 += BD
+    i1 = t
+    while i1 < U:
+        r = -g[i1]
+        if active[i1] == 0:
+            r = 0.0
+        delta[i1] = r
+        i1 += BD
+    if t == 0:
+        flag[None] = 1
+    _block_sync()
+    for j in range(U):
+        if t == 0 and flag[None] == 1:
+            s = L[j, j]
+            if s <= 1e-30 or s != s:
+                flag[None] = 0
+            else:
+                L[j, j] = ti.sqrt(s)
+        _block_sync()
+        if flag[None] == 1:
+            d = L[j, j]
+            i = j + 1 + t
+            while i < U:
+                L[i, j] = L[i, j] / d
+                i += BD
+        _block_sync()
+        if flag[None] == 1:
+            n = U - j - 1
+            q = t
+            while q < n * n:
+                i = j + 1 + q // n
+                c = j + 1 + q % n
+                if c <= i:
+                    L[i, c] = L[i, c] - L[i, j] * L[c, j]
+                q += BD
+        _block_sync()
+    ok = flag[None]
+    if ok == 1:
+        for k in range(U):          # forward: L y = −g (column by column)
+            if t == 0:
+                delta[k] = delta[k] / L[k, k]
+            _block_sync()
+            yk = delta[k]
+            i = k + 1 + t
+            while i < U:
+                delta[i] = delta[i] - L[i, k] * yk
+                i += BD
+            _block_sync()
+        for kk in range(U):         # backward: Lᵀ δ = y
+            k = U - 1 - kk
+            if t == 0:
+                delta[k] = delta[k] / L[k, k]
+            _block_sync()
+            xk = delta[k]
+            i = t
+            while i < k:
+                delta[i] = delta[i] - L[k, i] * xk
+                i += BD
+            _block_sync()
+    else:
+        i2 = t
+        while i2 < U:
+            delta[i2] = 0.0
+            i2 += BD
     return ok
 
 

@@ -92,6 +92,7 @@ valid, foreground, intrinsics).
 import dataclasses
 import logging
 import math
+import os
 
 import numpy as np
 import taichi as ti
@@ -354,6 +355,8 @@ class WarpSolver:
         self.frame = frame
         self.options = (options or WarpSolverOptions()).validate()
         self.history_capacity = int(history_capacity)
+        if pcg_unroll is None and os.environ.get("TIFUSION_PCG_UNROLL"):
+            pcg_unroll = int(os.environ["TIFUSION_PCG_UNROLL"])     # a benchmark's override
         if pcg_unroll is None:
             pcg_unroll = 0 if _ti_impl.current_cfg().arch == ti.cuda else 1
         elif int(pcg_unroll) < 1:

@@ -6,12 +6,19 @@ fixtures, never at import, so each module's ``ti.reset()`` leaves nothing dangli
 
 from __future__ import annotations
 
+import os
 import pathlib
 
 import pytest
 import taichi as ti
 
 import tifusion
+
+# Under pytest-xdist (``-n 2``) each worker's Taichi CPU loops take one thread (Taichi reads
+# TI_CPU_MAX_NUM_THREADS; subprocesses the tests start inherit it): two workers on two cores
+# then share the machine instead of four spinning threads contending for it.
+if os.environ.get("PYTEST_XDIST_WORKER") and "TI_CPU_MAX_NUM_THREADS" not in os.environ:
+    os.environ["TI_CPU_MAX_NUM_THREADS"] = "1"
 
 # Named tolerances: every comparison in the tests states one of these.
 TOL_F32 = 5e-5      # float32 kernels against float64 references, metres / unitless

@@ -205,13 +205,15 @@ def _reconstruct(seq, out, *extra):
 
 @pytest.fixture(scope="module")
 def killed_and_resumed(seq_path, tmp_path_factory):
-    """Run B uninterrupted and run A side by side (one CPU thread each); SIGKILL A once a
-    checkpoint exists and a frame after it was done, then resume A. Returns the folders and a
-    copy of the checkpoint A was resumed from."""
+    """Run B uninterrupted, then run A (one CPU thread each; B first, so that A and its resumed
+    run load the kernels B compiled from Taichi's offline cache); SIGKILL A once a checkpoint
+    exists and a frame after it was done, then resume A. Returns the folders and a copy of the
+    checkpoint A was resumed from."""
     root = tmp_path_factory.mktemp("kill")
     a, b = root / "A", root / "B"
     logs = {name: open(root / f"{name}.log", "w") for name in ("A", "B")}      # pipes could fill up
     proc_b = subprocess.Popen(_reconstruct(seq_path, b), env=SINGLE_THREAD, stdout=logs["B"], stderr=logs["B"])
+    proc_b.wait(timeout=900)
     proc_a = subprocess.Popen(_reconstruct(seq_path, a), env=SINGLE_THREAD, stdout=logs["A"], stderr=logs["A"])
     # processed frames: indices 0, 3, 4, ...; checkpoint after the 4th (index 5), live PLYs after
     # every 2nd: index 7's is the 6th, done after the first checkpoint and before the second

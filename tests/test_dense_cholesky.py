@@ -1,10 +1,15 @@
-"""The body solvers' damped dense Cholesky step against its float64 numpy twin."""
+"""The body solvers' damped dense Cholesky step against its float64 numpy twin.
+
+The serial solve runs on every backend; the one-block version (``block=True``) only compiles
+on CUDA and is tested there (``pytest --arch cuda``), at sizes below, at, and above the block's
+thread count."""
 
 import numpy as np
 import pytest
 import taichi as ti
 
-from tifusion.solvers.dense_cholesky import np_masked_cholesky_solve, ti_masked_cholesky_solve
+from tifusion.solvers.dense_cholesky import (SOLVE_BLOCK, block_solve_available, np_masked_cholesky_solve,
+                                             ti_block_masked_cholesky_solve, ti_masked_cholesky_solve)
 
 TOL_F64 = 1e-9
 U = 24
@@ -12,24 +17,69 @@ U = 24
 
 @ti.data_oriented
 class _Rig:
-    def __init__(self):
-        self.A = ti.field(ti.f64, shape=(U, U))
-        self.g = ti.field(ti.f64, shape=U)
-        self.L = ti.field(ti.f64, shape=(U, U))
-        self.delta = ti.field(ti.f64, shape=U)
-        self.active = ti.field(ti.i32, shape=U)
+    def __init__(self, n=U, block=False):
+        self.n = n
+        self.block = block
+        self.A = ti.field(ti.f64, shape=(n, n))
+        self.g = ti.field(ti.f64, shape=n)
+        self.L = ti.field(ti.f64, shape=(n, n))
+        self.delta = ti.field(ti.f64, shape=n)
+        self.active = ti.field(ti.i32, shape=n)
         self.ok = ti.field(ti.i32, shape=())
+        self.flag = ti.field(ti.i32, shape=())
 
     @ti.kernel
     def solve(self, lam: ti.f64, floor: ti.f64, eps: ti.f64):
-        for _ in range(1):
-            self.ok[None] = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U,
-                                                     lam, floor, eps)
+        n = ti.static(self.n)
+        if ti.static(self.block):
+            ti.loop_config(block_dim=SOLVE_BLOCK)
+            for t in range(SOLVE_BLOCK):
+                ok = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, self.A, self.g, self.active, self.L,
+                                                    self.delta, n, lam, floor, eps, self.flag)
+                if t == 0:
+                    self.ok[None] = ok
+        else:
+            for _ in range(1):
+                self.ok[None] = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, n,
+                                                         lam, floor, eps)
 
 
 @pytest.fixture(scope="module")
 def rig():
     return _Rig()
+
+
+@pytest.fixture(scope="module")
+def block_rigs():
+    if not block_solve_available():
+        pytest.skip("the one-block solve compiles on CUDA only (run with --arch cuda)")
+    return {n: _Rig(n, block=True) for n in (7, SOLVE_BLOCK, 106, 150)}
+
+
+@pytest.mark.parametrize("n", [7, SOLVE_BLOCK, 106, 150])
+def test_block_solve_matches_numpy(block_rigs, n):
+    rig = block_rigs[n]
+    rng = np.random.default_rng(n)
+    J = rng.normal(size=(3 * n, n))
+    A = J.T @ J
+    g = rng.normal(size=n)
+    active = (rng.random(n) > 0.2).astype(np.int32)
+    for lam, floor, eps in ((0.0, 0.0, 0.0), (0.3, 1e-4, 1e-12)):
+        rig.A.from_numpy(A)
+        rig.g.from_numpy(g)
+        rig.active.from_numpy(active)
+        rig.solve(lam, floor, eps)
+        ref, ok = np_masked_cholesky_solve(A, g, active, lam, floor, eps)
+        d = rig.delta.to_numpy()
+        assert ok == 1 and rig.ok[None] == 1
+        assert np.abs(d - ref).max() <= TOL_F64 * np.abs(ref).max()
+        assert np.all(d[active == 0] == 0.0)
+    bad = np.eye(n)
+    bad[n // 2, n // 2] = -1.0
+    rig.A.from_numpy(bad)
+    rig.active.from_numpy(np.ones(n, np.int32))
+    rig.solve(0.0, 0.0, 0.0)
+    assert rig.ok[None] == 0 and np.all(rig.delta.to_numpy() == 0.0)
 
 
 @pytest.mark.parametrize("lam, floor, eps", [(0.0, 0.0, 0.0), (1e-3, 0.0, 1e-12), (0.3, 1e-4, 0.0)])

@@ -235,7 +235,7 @@ class Reconstructor:
 
     def _record(self, frame, status, t_ms):
         b, p, tr = self.body_params
-        joints = self.model.forward(b, p, tr).joints
+        joints = self.model.posed_joints(b, p, tr)
         self.body_records.append({"frame": int(getattr(frame, "index", len(self.body_records))),
                                   "status": status, "betas": np.array(b, np.float64),
                                   "pose": np.array(p, np.float64), "trans": np.array(tr, np.float64),
@@ -246,7 +246,7 @@ class Reconstructor:
         kp = getattr(frame, "keypoints", None)
         res = self._fitter.fit(self.engine.frame, keypoints=kp)
         self.body_params = (res.betas.copy(), res.pose.copy(), res.trans.copy())
-        self.model.forward(*self.body_params)            # the body fields posed at the fit
+        self.model.pose_fields(*self.body_params)        # the body fields posed at the fit
         n = self.engine.surfels.live_count()
         if n:
             self._binder.classify_and_bind(0, n)
@@ -262,7 +262,7 @@ class Reconstructor:
         kp = getattr(frame, "keypoints", None)
         res = self._fitter.fit(self.engine.frame, keypoints=kp, start=self._x(self.body_params))
         self.body_params = (res.betas.copy(), res.pose.copy(), res.trans.copy())
-        self.model.forward(*self.body_params)
+        self.model.pose_fields(*self.body_params)
         self.last_body_residual = res.residual
         self._residuals = []
         self._x_before = None
@@ -298,7 +298,7 @@ class Reconstructor:
             self._residuals.append(res.residual)
             self._x_before = self._x(self.body_params)
             b, p, tr = res.betas, res.pose, res.trans
-            self.model.forward(b, p, tr)
+            self.model.pose_fields(b, p, tr)
         if mode in ("refine", "track+refine"):
             res = self._refiner.refine(b, p, tr, surfel_count=int(info["surfels"]))
             b, p, tr = res.betas, res.pose, res.trans

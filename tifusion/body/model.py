@@ -142,6 +142,21 @@ class SMPLModel:
                           transforms=st["transforms"], v_shaped=st["v_shaped"],
                           v_rest_posed=st["v_rest_posed"], joints_rest=st["joints_rest"])
 
+    def pose_fields(self, betas=None, pose=None, trans=None) -> None:
+        """Pose the body fields at (β, θ, translation) as ``forward`` does, without reading
+        anything back (the device state other solvers read)."""
+        from tifusion.solvers.lbs import lbs_forward
+
+        betas, pose, trans = self._params(betas, pose, trans)
+        self.fields.set_params(betas, pose, trans)
+        lbs_forward(self.fields)
+
+    def posed_joints(self, betas=None, pose=None, trans=None) -> np.ndarray:
+        """Pose the body fields and return only the posed joints (K, 3) float32 metres: one
+        read instead of ``forward``'s ten."""
+        self.pose_fields(betas, pose, trans)
+        return self.fields.joints.to_numpy()
+
     def jacobians(self, betas=None, pose=None, trans=None) -> dict:
         """Analytic Jacobians at (β, θ, trans), float32 numpy:
 

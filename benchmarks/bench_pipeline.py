@@ -1,0 +1,156 @@
+"""End-to-end benchmark: the full system (surfel fusion + the tracked body) on a synthetic sequence.
+
+    python benchmarks/bench_pipeline.py --arch cuda [--frames 300] [--size 640x480] [--motion wave]
+                                        [--body-mode track] [--seq EXISTING_SEQ] [--json OUT.json]
+
+Runs ``tifusion.Reconstructor`` over a generated sequence (clothing, held object, floor and wall,
+Kinect noise) read from disk with prefetching, exactly as ``tifusion reconstruct`` does, and
+prints per-stage medians (the engine's stages synced per stage on every other frame, the body
+stage), the median whole-frame time of the frames run without stage syncs (what a user sees),
+frames per second, kernel launches and host reads per frame, and the process's peak GPU memory
+(``nvidia-smi``, the whole process: Taichi's memory pool included). The first ``--warmup``
+frames (kernel compilation, the first-frame body fit) are left out of the medians; the first
+frame's fit is reported on its own.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+
+def gpu_memory_mb() -> float | None:
+    """This process's GPU memory in MiB by nvidia-smi, or None where it cannot be asked."""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-compute-apps=pid,used_memory", "--format=csv,noheader,nounits"],
+                             capture_output=True, text=True, timeout=20).stdout
+    except Exception:
+        return None
+    for line in out.splitlines():
+        parts = [p.strip() for p in line.split(",")]
+        if len(parts) == 2 and parts[0] == str(os.getpid()):
+            return float(parts[1])
+    return None
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arch", default="cuda", choices=["cuda", "cpu", "auto"])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--size", default="640x480")
+    ap.add_argument("--motion", default="wave")
+    ap.add_argument("--body-mode", default="track", choices=["track", "refine", "track+refine", "none"])
+    ap.add_argument("--seq", default=None, help="an existing sequence (else one is generated)")
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--device-memory-gb", type=float, default=None,
+                    help="Taichi's CUDA memory pool size (default: Taichi's)")
+    ap.add_argument("--progress", action="store_true", help="print each frame's time as it ends")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+
+    import taichi as ti
+
+    import tifusion
+    from bench_fusion import LaunchCounter
+    from tifusion.config import Config
+    from tifusion.io import open_sequence
+    from tifusion.reconstructor import Reconstructor
+
+    kw = {} if args.device_memory_gb is None else {"device_memory_GB": args.device_memory_gb}
+    arch = tifusion.init(args.arch, **kw)
+    device = "cpu"
+    if arch == "cuda":
+        try:
+            device = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+                                    capture_output=True, text=True, timeout=20).stdout.strip().splitlines()[0]
+        except Exception:
+            device = "cuda"
+    seq_path = args.seq
+    if seq_path is None:
+        from tifusion.synth.scene import SynthOptions, generate
+
+        w, h = (int(x) for x in args.size.split("x"))
+        seq_path = pathlib.Path(tempfile.mkdtemp(prefix="tifusion_pipe_")) / "seq"
+        t0 = time.perf_counter()
+        generate(seq_path, SynthOptions(frames=args.frames, width=w, height=h, motion=args.motion),
+                 progress=False)
+        print(f"generated {args.frames} frames ({w}x{h}, {args.motion}, clothing, object, noise) "
+              f"in {time.perf_counter() - t0:.1f} s")
+    seq = open_sequence(seq_path)
+    use_body = args.body_mode != "none"
+    rec = Reconstructor(Config(), model="builtin", intrinsics=seq.intrinsics, body=use_body,
+                        body_mode=args.body_mode if use_body else "track")
+    counter = LaunchCounter()
+    synced, plain, launches, reads, first = [], [], [], [], None
+    peak = 0.0
+    t_all = time.perf_counter()
+    for i, fr in enumerate(seq.frames(prefetch=4)):
+        if i >= args.frames:
+            break
+        unsynced = i % 2 == 1
+        rec.engine.profile = not unsynced
+        counter.launches = counter.reads = 0
+        counter.on = True
+        t0 = time.perf_counter()
+        info = rec.process(fr)
+        if arch == "cuda":
+            ti.sync()
+        wall = 1e3 * (time.perf_counter() - t0)
+        counter.on = False
+        info["wall"] = wall
+        if args.progress:
+            print(f"frame {i}: {wall:.1f} ms (body {info.get('body', 0.0):.1f}), {info.get('body_status')}", flush=True)
+        if i == 0:
+            first = wall
+        if i >= args.warmup and "skipped" not in info:
+            (plain if unsynced else synced).append(info)
+            launches.append(counter.launches)
+            reads.append(counter.reads)
+        if i % 25 == 0 and arch == "cuda":
+            m = gpu_memory_mb()
+            if m is not None:
+                peak = max(peak, m)
+    elapsed = time.perf_counter() - t_all
+    if arch == "cuda":
+        m = gpu_memory_mb()
+        if m is not None:
+            peak = max(peak, m)
+    stages = ["upload", "preprocess", "rigid_icp", "warp_solve", "fusion", "graph", "body", "total"]
+    med = {s: statistics.median([r[s] for r in synced if s in r]) for s in stages if any(s in r for r in synced)}
+    frame_ms = statistics.median([r["wall"] for r in plain]) if plain else float("nan")
+    status = {}
+    for r in rec.body_records if use_body else []:
+        status[r["status"]] = status.get(r["status"], 0) + 1
+    last = (synced or plain)[-1]
+    print(f"\ntifusion full system, {device}, arch {arch}, {args.size}, {args.frames} frames "
+          f"({len(synced)} synced + {len(plain)} unsynced after {args.warmup} warm-up), body {args.body_mode}")
+    print(f"| stage | median ms |\n|---|---:|")
+    for s, v in med.items():
+        print(f"| {s if s != 'total' else 'engine total (synced stages)'} | {v:.2f} |")
+    print(f"| **frame, unsynced stages (what a user sees)** | **{frame_ms:.2f}** |")
+    print(f"frames/s {1e3 / frame_ms:.1f}; kernel launches per frame {statistics.median(launches):.0f}; "
+          f"host reads per frame {statistics.median(reads):.0f}; first frame (compile + body fit) {first / 1e3:.1f} s; "
+          f"whole run {elapsed:.1f} s")
+    print(f"surfels {last.get('surfels')}, nodes {last.get('nodes')}; body status counts {status}")
+    if peak:
+        print(f"peak GPU memory of the process (nvidia-smi) {peak:.0f} MiB")
+    if args.json:
+        out = {"device": device, "arch": arch, "size": args.size, "frames": args.frames, "motion": args.motion,
+               "body_mode": args.body_mode, "median_ms": med, "frame_ms_unsynced": frame_ms,
+               "launches_per_frame": statistics.median(launches), "reads_per_frame": statistics.median(reads),
+               "first_frame_s": first / 1e3, "peak_gpu_mib": peak or None, "status_counts": status,
+               "surfels": last.get("surfels"), "nodes": last.get("nodes"),
+               "per_frame": [{k: v for k, v in r.items() if isinstance(v, (int, float))} for r in synced + plain]}
+        pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
+    rec.release()
+
+
+if __name__ == "__main__":
+    main()
