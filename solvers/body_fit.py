@@ -76,7 +76,8 @@ from scipy.spatial.transform import Rotation
 from tifusion.fields.frame import PIXEL_SURFEL
 
 from .body_prior import pose_prior_arrays
-from .dense_cholesky import SOLVE_BLOCK, block_solve_available, ti_block_masked_cholesky_solve, ti_masked_cholesky_solve
+from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
+                             ti_masked_cholesky_solve)
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions
 from .lbs import lbs_forward, lbs_jacobian, params_from_vector
@@ -410,6 +411,8 @@ class BodyFitter:
         self.solve_flag = ti.field(ti.i32, shape=())
         #: the normal equations are solved by one thread block (CUDA) instead of one thread.
         self.block_solve = block_solve_available() if block_solve is None else bool(block_solve)
+        #: the normal equations in (entry, lane) partial sums (the GPU's layout) or by entry (the CPU's).
+        self._lane_sums = block_solve_available()
         self.accepted = ti.field(ti.i32, shape=())
         self._lane_e = ti.field(ti.f64, shape=_LANES)
         #: (U + 2,) f64: x_cur, E, accepted steps — the one read per stage.
@@ -658,7 +661,7 @@ class BodyFitter:
         self._set_scales(sigma)
         self._eval(self.x_cur, True, 0)
         self._kernel_normal_equations(self.num_points)
-        self._kernel_solve()
+        self._solve()
         self._eval(self.x_trial, False, 1)
         self._kernel_accept()
 
@@ -1020,7 +1023,7 @@ class BodyFitter:
         L = ti.static(NE_LANES)
         n_live = n_pts + (R - P)
         steps = (n_live + L - 1) // L
-        if ti.static(not self.block_solve):
+        if ti.static(not self._lane_sums):
             for p in range(self.n_pairs):
                 a = self.pair_a[p]
                 b = self.pair_b[p]
@@ -1087,36 +1090,47 @@ class BodyFitter:
                     acc += self.g_part[a * L + lane]
                 self.g[a] = acc
 
+    def _solve(self):
+        """Damped Cholesky solve of (A + λ diag(A)) δ = −g into x_trial: by one CUDA thread block
+        on the GPU once ``block_solve_works`` vouched for it, else in one thread
+        (``solvers.dense_cholesky``)."""
+        if self.block_solve and not block_solve_works(self.U):
+            self.block_solve = False
+        if self.block_solve:
+            self._kernel_solve_block()
+        else:
+            self._kernel_solve()
+
+    @ti.kernel
+    def _kernel_solve_block(self):
+        U = ti.static(self.U)
+        ti.loop_config(block_dim=SOLVE_BLOCK)
+        for t in range(SOLVE_BLOCK):
+            lam = self.lam[None]
+            ok = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, self.A, self.g, self.active, self.L,
+                                                self.delta, U, lam, 0.0, 1e-12, self.solve_flag)
+            i = t
+            while i < U:
+                step = ti.cast(0.0, ti.f64)
+                if ok == 1 and self.active[i] != 0:
+                    step = self.delta[i]
+                self.x_trial[i] = self.x_cur[i] + step
+                i += SOLVE_BLOCK
+            if t == 0:
+                self.solve_ok[None] = ok
+
     @ti.kernel
     def _kernel_solve(self):
-        """Damped Cholesky solve of (A + λ diag(A)) δ = −g: by one CUDA thread block on the GPU,
-        in one thread on the CPU (``solvers.dense_cholesky``)."""
         U = ti.static(self.U)
-        if ti.static(self.block_solve):
-            ti.loop_config(block_dim=SOLVE_BLOCK)
-            for t in range(SOLVE_BLOCK):
-                lam = self.lam[None]
-                ok = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, self.A, self.g, self.active, self.L,
-                                                    self.delta, U, lam, 0.0, 1e-12, self.solve_flag)
-                i = t
-                while i < U:
-                    step = ti.cast(0.0, ti.f64)
-                    if ok == 1 and self.active[i] != 0:
-                        step = self.delta[i]
-                    self.x_trial[i] = self.x_cur[i] + step
-                    i += SOLVE_BLOCK
-                if t == 0:
-                    self.solve_ok[None] = ok
-        else:
-            for _ in range(1):
-                lam = self.lam[None]
-                ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam, 0.0, 1e-12)
-                for i in range(U):
-                    step = ti.cast(0.0, ti.f64)
-                    if ok == 1 and self.active[i] != 0:
-                        step = self.delta[i]
-                    self.x_trial[i] = self.x_cur[i] + step
-                self.solve_ok[None] = ok
+        for _ in range(1):
+            lam = self.lam[None]
+            ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam, 0.0, 1e-12)
+            for i in range(U):
+                step = ti.cast(0.0, ti.f64)
+                if ok == 1 and self.active[i] != 0:
+                    step = self.delta[i]
+                self.x_trial[i] = self.x_cur[i] + step
+            self.solve_ok[None] = ok
 
     @ti.kernel
     def _kernel_accept(self):

@@ -60,7 +60,8 @@ import math
 import numpy as np
 import taichi as ti
 
-from .dense_cholesky import SOLVE_BLOCK, block_solve_available, ti_block_masked_cholesky_solve, ti_masked_cholesky_solve
+from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
+                             ti_masked_cholesky_solve)
 from .knn import K_NEIGHBOURS, BodyKNN, KNNOptions, KNNOutputs
 from .lbs import lbs_forward, lbs_jacobian, params_from_vector
 
@@ -429,7 +430,12 @@ class BodyRefiner:
             self._eval(self.x_cur, True, 0)
             self._kernel_partials()
             self._kernel_reduce()
-            self._kernel_solve(it)
+            if self.block_solve and not block_solve_works(self.U):
+                self.block_solve = False
+            if self.block_solve:
+                self._kernel_solve_block(it)
+            else:
+                self._kernel_solve(it)
             for s in range(int(o.line_search_steps)):
                 self._kernel_trial(float(o.line_search_shrink) ** s)
                 self._eval(self.x_trial, False, 1)
@@ -708,29 +714,32 @@ class BodyRefiner:
 
     @ti.kernel
     def _kernel_solve(self, it: ti.i32):
-        """(A + λ (diag A + ε)) δ = −g by a dense float64 Cholesky: one CUDA thread block on the
-        GPU, one thread on the CPU (``solvers.dense_cholesky``)."""
+        """(A + λ (diag A + ε)) δ = −g by a dense float64 Cholesky in one thread (the CPU's, and
+        the GPU's fallback)."""
         U = ti.static(self.U)
-        if ti.static(self.block_solve):
-            ti.loop_config(block_dim=SOLVE_BLOCK)
-            for t in range(SOLVE_BLOCK):
-                lam = self.lam[None]
-                ok = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, self.A, self.g, self.active, self.L,
-                                                    self.delta, U, lam, _DIAG_FLOOR, 0.0, self.solve_flag)
-                if t == 0:
-                    if it == 0:
-                        self.e_hist[0] = self.e_cur[None]
-                        self.pairs_initial[None] = self.pairs_cur[None]
-                    self.solve_ok[None] = ok
-                    self.taken[None] = -1
-        else:
-            for _ in range(1):
+        for _ in range(1):
+            if it == 0:
+                self.e_hist[0] = self.e_cur[None]
+                self.pairs_initial[None] = self.pairs_cur[None]
+            lam = self.lam[None]
+            ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam,
+                                          _DIAG_FLOOR, 0.0)
+            self.solve_ok[None] = ok
+            self.taken[None] = -1
+
+    @ti.kernel
+    def _kernel_solve_block(self, it: ti.i32):
+        """The same solve by one CUDA thread block (``solvers.dense_cholesky``)."""
+        U = ti.static(self.U)
+        ti.loop_config(block_dim=SOLVE_BLOCK)
+        for t in range(SOLVE_BLOCK):
+            lam = self.lam[None]
+            ok = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, self.A, self.g, self.active, self.L,
+                                                self.delta, U, lam, _DIAG_FLOOR, 0.0, self.solve_flag)
+            if t == 0:
                 if it == 0:
                     self.e_hist[0] = self.e_cur[None]
                     self.pairs_initial[None] = self.pairs_cur[None]
-                lam = self.lam[None]
-                ok = ti_masked_cholesky_solve(self.A, self.g, self.active, self.L, self.delta, U, lam,
-                                              _DIAG_FLOOR, 0.0)
                 self.solve_ok[None] = ok
                 self.taken[None] = -1
 

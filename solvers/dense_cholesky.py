@@ -25,6 +25,76 @@ def block_solve_available() -> bool:
     return _ti_impl.current_cfg().arch == ti.cuda
 
 
+_BLOCK_VERIFIED: dict = {}
+
+
+def block_solve_works(n: int) -> bool:
+    """On CUDA, solve two seeded systems of ``n`` unknowns (SPD with held unknowns, and an
+    indefinite one) with ``ti_block_masked_cholesky_solve`` and compare with the float64 numpy
+    twin; True when both agree (1e-8 relative). The body solvers call it once per size before
+    they use the block solve and fall back to the one-thread solve (with a logged warning) when
+    it fails, so a device or compiler that handles block barriers differently costs speed, not
+    correctness. False off CUDA. Cached per size and runtime."""
+    import logging
+
+    key = (int(n), id(_ti_impl.get_runtime().prog))
+    if key in _BLOCK_VERIFIED:
+        return _BLOCK_VERIFIED[key]
+    ok = False
+    why = "not on CUDA"
+    if block_solve_available():
+        try:
+            ok, why = _check_block_solve(int(n))
+        except Exception as exc:          # a compile or launch failure: fall back
+            ok, why = False, f"{type(exc).__name__}: {exc}"
+    if not ok and block_solve_available():
+        logging.getLogger("tifusion").warning("the one-block Cholesky solve failed its check at %d unknowns "
+                                              "(%s): the body solvers use the one-thread solve", n, why)
+    _BLOCK_VERIFIED[key] = ok
+    return ok
+
+
+def _check_block_solve(n: int) -> tuple:
+    A = ti.field(ti.f64, shape=(n, n))
+    g = ti.field(ti.f64, shape=n)
+    L = ti.field(ti.f64, shape=(n, n))
+    delta = ti.field(ti.f64, shape=n)
+    active = ti.field(ti.i32, shape=n)
+    out = ti.field(ti.i32, shape=())
+    flag = ti.field(ti.i32, shape=())
+
+    @ti.kernel
+    def run(lam: ti.f64):
+        ti.loop_config(block_dim=SOLVE_BLOCK)
+        for t in range(SOLVE_BLOCK):
+            r = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, A, g, active, L, delta, n, lam, 1e-4, 1e-12, flag)
+            if t == 0:
+                out[None] = r
+
+    rng = np.random.default_rng(n)
+    J = rng.normal(size=(2 * n, n))
+    Am = J.T @ J
+    gv = rng.normal(size=n)
+    act = (rng.random(n) > 0.2).astype(np.int32)
+    A.from_numpy(Am)
+    g.from_numpy(gv)
+    active.from_numpy(act)
+    run(0.1)
+    ref, ok_ref = np_masked_cholesky_solve(Am, gv, act, 0.1, 1e-4, 1e-12)
+    d = delta.to_numpy()
+    err = float(np.abs(d - ref).max() / max(np.abs(ref).max(), 1e-30))
+    if out[None] != 1 or ok_ref != 1 or not err <= 1e-8:
+        return False, f"SPD system: status {out[None]}, relative error {err:.3g}"
+    bad = np.eye(n)
+    bad[n // 2, n // 2] = -1.0
+    A.from_numpy(bad)
+    active.from_numpy(np.ones(n, np.int32))
+    run(0.0)
+    if out[None] != 0 or np.any(delta.to_numpy() != 0.0):
+        return False, "an indefinite system was not refused"
+    return True, "agrees with numpy"
+
+
 @ti.func
 def ti_masked_cholesky_solve(A: ti.template(), g: ti.template(), active: ti.template(), L: ti.template(),
                              delta: ti.template(), U: ti.template(), lam, floor, eps):

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from tifusion.solvers.dense_cholesky import (SOLVE_BLOCK, block_solve_available, np_masked_cholesky_solve,
+from tifusion.solvers.dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works,
+                                             np_masked_cholesky_solve,
                                              ti_block_masked_cholesky_solve, ti_masked_cholesky_solve)
 
 TOL_F64 = 1e-9
@@ -80,6 +81,12 @@ def test_block_solve_matches_numpy(block_rigs, n):
     rig.active.from_numpy(np.ones(n, np.int32))
     rig.solve(0.0, 0.0, 0.0)
     assert rig.ok[None] == 0 and np.all(rig.delta.to_numpy() == 0.0)
+
+
+def test_block_solve_self_check():
+    """The body solvers' runtime check: True on CUDA (where the tests above pass), False (no
+    check run, the one-thread solve used) elsewhere."""
+    assert block_solve_works(106) is block_solve_available()
 
 
 @pytest.mark.parametrize("lam, floor, eps", [(0.0, 0.0, 0.0), (1e-3, 0.0, 1e-12), (0.3, 1e-4, 0.0)])
