@@ -77,7 +77,7 @@ from tifusion.fields.frame import PIXEL_SURFEL
 
 from .body_prior import pose_prior_arrays
 from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
-                             ti_masked_cholesky_solve)
+                             ti_lane_partial_sums, ti_masked_cholesky_solve)
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions
 from .lbs import lbs_forward, lbs_jacobian, params_from_vector
@@ -302,7 +302,7 @@ class BodyFitter:
 
     def __init__(self, model, height: int, width: int, options: BodyFitOptions | None = None,
                  segmentation: SegmentationOptions | None = None, keypoint_map=None,
-                 block_solve: bool | None = None):
+                 block_solve: bool | None = None, lane_sums: bool | None = None):
         self.model = model
         self.body = model.fields
         self.options = (options or BodyFitOptions()).validate()
@@ -411,8 +411,9 @@ class BodyFitter:
         self.solve_flag = ti.field(ti.i32, shape=())
         #: the normal equations are solved by one thread block (CUDA) instead of one thread.
         self.block_solve = block_solve_available() if block_solve is None else bool(block_solve)
-        #: the normal equations in (entry, lane) partial sums (the GPU's layout) or by entry (the CPU's).
-        self._lane_sums = block_solve_available()
+        #: the normal equations in (entry, lane) partial sums (the GPU's layout, default on CUDA)
+        #: or by entry down contiguous rows (the CPU's); the same sums either way.
+        self._lane_sums = block_solve_available() if lane_sums is None else bool(lane_sums)
         self.accepted = ti.field(ti.i32, shape=())
         self._lane_e = ti.field(ti.f64, shape=_LANES)
         #: (U + 2,) f64: x_cur, E, accepted steps — the one read per stage.
@@ -1022,7 +1023,6 @@ class BodyFitter:
         R = ti.static(self.R)
         L = ti.static(NE_LANES)
         n_live = n_pts + (R - P)
-        steps = (n_live + L - 1) // L
         if ti.static(not self._lane_sums):
             for p in range(self.n_pairs):
                 a = self.pair_a[p]
@@ -1044,38 +1044,8 @@ class BodyFitter:
                         acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
                 self.g[a] = acc
         else:
-            for t in range(self.n_pairs * L):
-                p = t // L
-                lane = t % L
-                a = self.pair_a[p]
-                b = self.pair_b[p]
-                acc = ti.cast(0.0, ti.f64)
-                if self.active[a] != 0 and self.active[b] != 0:
-                    for s in range(steps):
-                        k = lane + s * L
-                        if k < n_live:
-                            r = k
-                            if k >= n_pts:
-                                r = P + (k - n_pts)
-                            w = self.wgt[r]
-                            if w != 0.0:
-                                acc += ti.cast(w * self.jac[a, r] * self.jac[b, r], ti.f64)
-                self.A_part[t] = acc
-            for t in range(self.U * L):
-                a = t // L
-                lane = t % L
-                acc = ti.cast(0.0, ti.f64)
-                if self.active[a] != 0:
-                    for s in range(steps):
-                        k = lane + s * L
-                        if k < n_live:
-                            r = k
-                            if k >= n_pts:
-                                r = P + (k - n_pts)
-                            w = self.wgt[r]
-                            if w != 0.0:
-                                acc += ti.cast(w * self.jac[a, r] * self.res[r], ti.f64)
-                self.g_part[t] = acc
+            ti_lane_partial_sums(self.n_pairs, self.U, L, self.pair_a, self.pair_b, self.active, self.wgt, self.jac,
+                                 self.res, self.A_part, self.g_part, n_pts, P - n_pts, n_live)
             for p in range(self.n_pairs):
                 a = self.pair_a[p]
                 b = self.pair_b[p]

@@ -61,7 +61,7 @@ import numpy as np
 import taichi as ti
 
 from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
-                             ti_masked_cholesky_solve)
+                             ti_lane_partial_sums, ti_masked_cholesky_solve)
 from .knn import K_NEIGHBOURS, BodyKNN, KNNOptions, KNNOutputs
 from .lbs import lbs_forward, lbs_jacobian, params_from_vector
 
@@ -660,35 +660,9 @@ class BodyRefiner:
     @ti.kernel
     def _kernel_partials(self):
         """Per-lane partial sums of Σ ω J_a J_b (upper triangle) and Σ ω J_a D, float64."""
-        L = ti.static(NE_LANES)
         N = ti.static(self.N)
-        steps = (N + L - 1) // L
-        for t in range(self.n_pairs * L):
-            p = t // L
-            lane = t % L
-            a = self.pair_a[p]
-            b = self.pair_b[p]
-            acc = ti.cast(0.0, ti.f64)
-            if self.active[a] != 0 and self.active[b] != 0:
-                for s in range(steps):
-                    r = lane + s * L
-                    if r < N:
-                        w = self.wgt[r]
-                        if w != 0.0:
-                            acc += ti.cast(w * self.jac[a, r] * self.jac[b, r], ti.f64)
-            self.A_part[t] = acc
-        for t in range(self.U * L):
-            a = t // L
-            lane = t % L
-            acc = ti.cast(0.0, ti.f64)
-            if self.active[a] != 0:
-                for s in range(steps):
-                    r = lane + s * L
-                    if r < N:
-                        w = self.wgt[r]
-                        if w != 0.0:
-                            acc += ti.cast(w * self.jac[a, r] * self.res[r], ti.f64)
-            self.g_part[t] = acc
+        ti_lane_partial_sums(self.n_pairs, self.U, NE_LANES, self.pair_a, self.pair_b, self.active, self.wgt,
+                             self.jac, self.res, self.A_part, self.g_part, N, 0, N)
 
     @ti.kernel
     def _kernel_reduce(self):

@@ -246,6 +246,52 @@ def ti_block_masked_cholesky_solve(t, BD: ti.template(), A: ti.template(), g: ti
     return ok
 
 
+@ti.func
+def ti_lane_partial_sums(n_pairs: ti.template(), U: ti.template(), L: ti.template(), pair_a: ti.template(),
+                         pair_b: ti.template(), active: ti.template(), wgt: ti.template(), jac: ti.template(),
+                         res: ti.template(), A_part: ti.template(), g_part: ti.template(), n_first, gap, n_live):
+    """Per-lane partial sums of the normal equations, float64: ``A_part[p·L + lane]`` = Σ ω J_a J_b
+    over the rows of that lane for the upper-triangle pair p = (pair_a[p], pair_b[p]), and
+    ``g_part[a·L + lane]`` = Σ ω J_a r; the live rows are k = 0..n_live−1, row k itself below
+    ``n_first`` and row k + ``gap`` from there on (the fit's point rows, then its other rows).
+    ``jac`` (U, R) unknown-major, ``wgt`` and ``res`` (R,); held unknowns (``active`` 0) sum 0.
+    A lane takes every L-th live row, so the threads of a warp read consecutive rows. Two
+    top-level loops: call it from a kernel's top level."""
+    steps = (n_live + L - 1) // L
+    for t in range(n_pairs * L):
+        p = t // L
+        lane = t % L
+        a = pair_a[p]
+        b = pair_b[p]
+        acc = ti.cast(0.0, ti.f64)
+        if active[a] != 0 and active[b] != 0:
+            for s in range(steps):
+                k = lane + s * L
+                if k < n_live:
+                    r = k
+                    if k >= n_first:
+                        r = k + gap
+                    w = wgt[r]
+                    if w != 0.0:
+                        acc += ti.cast(w * jac[a, r] * jac[b, r], ti.f64)
+        A_part[t] = acc
+    for t in range(U * L):
+        a = t // L
+        lane = t % L
+        acc = ti.cast(0.0, ti.f64)
+        if active[a] != 0:
+            for s in range(steps):
+                k = lane + s * L
+                if k < n_live:
+                    r = k
+                    if k >= n_first:
+                        r = k + gap
+                    w = wgt[r]
+                    if w != 0.0:
+                        acc += ti.cast(w * jac[a, r] * res[r], ti.f64)
+        g_part[t] = acc
+
+
 def np_masked_cholesky_solve(A, g, active, lam, floor, eps):
     """Twin of ``ti_masked_cholesky_solve`` (float64 numpy): (δ (U,), ok)."""
     A = np.asarray(A, np.float64)

@@ -252,6 +252,33 @@ def test_pose_templates_reach_their_targets_inside_the_limits(fitter, model):
                     assert cos >= np.cos(np.radians(POSE_AIM_DEG)), (name, side, a, b, cos)
 
 
+@pytest.mark.parametrize("lanes", [False, True])
+def test_normal_equations_match_numpy(scenes, fitter, model, lanes):
+    """JᵀWJ and JᵀWr over the live rows (the points, then the rows from P_cap on) against float64
+    numpy from the rows, in the per-entry layout (the CPU's) and the lane partial sums (CUDA's)."""
+    fit = fitter if lanes == fitter._lane_sums else BodyFitter(model, H, W, FAST, lane_sums=lanes)
+    seq, fr, _ = scenes["rest"]
+    f = _frame(seq, fr, with_mask=True)
+    fit.prepare(f, use_mask=True)
+    x = fit.hypothesis_params("a", 10.0)
+    fit.x_cur.from_numpy(x)
+    act = np.ones(fit.U, np.int32)
+    act[5] = 0                                            # a held unknown: its row and column are 0
+    fit.active.from_numpy(act)
+    fit.evaluate_current(0.05)
+    fit._kernel_normal_equations(fit.num_points)
+    rows = fit.rows_numpy()
+    live = np.r_[np.arange(rows["P"]), np.arange(rows["P_cap"], len(rows["res"]))]
+    J = rows["jac"][live].astype(np.float64) * act
+    w = rows["wgt"][live].astype(np.float64)
+    A_ref = J.T @ (w[:, None] * J)
+    g_ref = J.T @ (w * rows["res"][live].astype(np.float64))
+    A, g = fit.A.to_numpy(), fit.g.to_numpy()
+    assert np.abs(A - A_ref).max() <= 1e-5 * np.abs(A_ref).max()
+    assert np.abs(g - g_ref).max() <= 1e-5 * np.abs(g_ref).max()
+    assert np.all(A[5] == 0.0) and g[5] == 0.0
+
+
 def test_lm_lowers_the_objective(scenes, fitter):
     seq, fr, _ = scenes["rest"]
     f = _frame(seq, fr, with_mask=True)
