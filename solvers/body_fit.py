@@ -80,7 +80,7 @@ from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_wor
                              ti_lane_partial_sums, ti_masked_cholesky_solve)
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions
-from .lbs import lbs_forward, lbs_jacobian, params_from_vector
+from .lbs import pose_from_vector
 from .person_segmentation import PersonSegmenter, SegmentationOptions
 
 #: Starting poses of the hypotheses, in the body's frame (+x the body's left, +y up, +z its
@@ -636,10 +636,7 @@ class BodyFitter:
                              1.0 if self.has_keypoints else 0.0]
 
     def _eval(self, x_field, with_jac: bool, target: int):
-        params_from_vector(self.body, x_field)
-        lbs_forward(self.body)
-        if with_jac and not self._rigid:
-            lbs_jacobian(self.body)
+        pose_from_vector(self.body, x_field, jacobian=with_jac and not self._rigid)    # one launch
         self.knn.build(self.body.vertices, self.model.num_vertices)
         self.knn.query(self.points, self.num_points, *self.knn_out.fields())
         self._rows(with_jac, target)

@@ -63,7 +63,7 @@ import taichi as ti
 from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
                              ti_lane_partial_sums, ti_masked_cholesky_solve)
 from .knn import K_NEIGHBOURS, BodyKNN, KNNOptions, KNNOutputs
-from .lbs import lbs_forward, lbs_jacobian, params_from_vector
+from .lbs import pose_from_vector
 
 #: Regulariser of the inverse-squared-distance interpolation weights, m²: (1 mm)². Surfels are
 #: a few mm apart, so this rounds the weights' peaks at the surfel centres without flattening
@@ -458,10 +458,7 @@ class BodyRefiner:
                                 pairs_initial=int(tail[3]))
 
     def _eval(self, x_field, with_jac: bool, target: int) -> None:
-        params_from_vector(self.body, x_field)
-        lbs_forward(self.body)
-        if with_jac:
-            lbs_jacobian(self.body)
+        pose_from_vector(self.body, x_field, jacobian=with_jac)     # one launch
         self.knn.query(self.body.vertices, self.N, *self.nn.fields())
         self._kernel_rows(self.body, self.surfels, int(with_jac), target)
 

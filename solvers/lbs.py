@@ -25,9 +25,10 @@ import taichi as ti
 from .geometry import ti_rodrigues, ti_skew, ti_so3_left_jacobian
 
 
-@ti.kernel
-def _kernel_lbs(body: ti.template()):
-    """Forward pass: rest joints, chain, shape + pose blend, skinning, normals (see module doc)."""
+@ti.func
+def _func_lbs(body: ti.template()):
+    """Forward pass: rest joints, chain, shape + pose blend, skinning, normals (see module doc).
+    Top-level loops: called from a kernel's top level they run as its parallel tasks."""
     K = ti.static(body.num_joints)
     B = ti.static(body.num_betas)
     S = ti.static(body.max_influences)
@@ -89,8 +90,8 @@ def _kernel_lbs(body: ti.template()):
         body.normals[i] = nrm / ti.max(nrm.norm(), 1e-20)
 
 
-@ti.kernel
-def _kernel_lbs_jacobian(body: ti.template()):
+@ti.func
+def _func_lbs_jacobian(body: ti.template()):
     """Jacobians of posed vertices and joints w.r.t. θ and β at the last forward pass's parameters."""
     K = ti.static(body.num_joints)
     B = ti.static(body.num_betas)
@@ -162,6 +163,16 @@ def _kernel_lbs_jacobian(body: ti.template()):
             body.jac_betas[b, i] = acc
 
 
+@ti.kernel
+def _kernel_lbs(body: ti.template()):
+    _func_lbs(body)
+
+
+@ti.kernel
+def _kernel_lbs_jacobian(body: ti.template()):
+    _func_lbs_jacobian(body)
+
+
 def lbs_forward(body) -> None:
     """Run the forward pass on ``body`` (a ``BodyModelFields``) from its β, θ, translation fields."""
     _kernel_lbs(body)
@@ -172,8 +183,8 @@ def lbs_jacobian(body) -> None:
     _kernel_lbs_jacobian(body)
 
 
-@ti.kernel
-def _kernel_params_from_vector(body: ti.template(), x: ti.template()):
+@ti.func
+def _func_params_from_vector(body: ti.template(), x: ti.template()):
     K = ti.static(body.num_joints)
     B = ti.static(body.num_betas)
     for j in range(K):
@@ -184,7 +195,26 @@ def _kernel_params_from_vector(body: ti.template(), x: ti.template()):
         body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
 
 
+@ti.kernel
+def _kernel_params_from_vector(body: ti.template(), x: ti.template()):
+    _func_params_from_vector(body, x)
+
+
+@ti.kernel
+def _kernel_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.template()):
+    _func_params_from_vector(body, x)
+    _func_lbs(body)
+    if ti.static(jacobian):
+        _func_lbs_jacobian(body)
+
+
 def params_from_vector(body, x) -> None:
     """Set θ, β and t of ``body`` from the stacked unknowns of the body solvers: ``x`` a
     (3K + B + 3,) field (θ axis-angle radians root first, then β, then t metres). One launch."""
     _kernel_params_from_vector(body, x)
+
+
+def pose_from_vector(body, x, jacobian: bool = False) -> None:
+    """``params_from_vector``, ``lbs_forward`` and (``jacobian``) ``lbs_jacobian`` in one launch
+    (the body solvers' evaluation: each launch from Python costs tens of µs on a GPU)."""
+    _kernel_pose_from_vector(body, x, bool(jacobian))
