@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# The GPU checks and benchmarks of one device session, in priority order, each under its own
+# time limit, outputs in $OUT (default ./gpu_out). Run from the repository root on a CUDA machine
+# where taichi (and pytest) import, e.g. after
+#   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site .whl/*.whl .
+#   export PYTHONPATH=/tmp/site
+# Usage: bash benchmarks/gpu_checks.sh [SECONDS]   (the whole budget, default 560)
+set -u
+BUDGET=${1:-560}
+OUT=${OUT:-gpu_out}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+T0=$(date +%s)
+left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
+step() { echo "=== $1 at $(( $(date +%s) - T0 )) s"; }
+# Taichi's compile warnings, filtered from the printed tails (the files keep everything)
+F="Potential division|pcg.py|beta = g|den = delta|\^\^\^|^$|Warning|While compiling|not int32|activate|deactivate"
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
+
+step "block Cholesky against numpy (CUDA only)"
+timeout 90 python3 -P -m pytest -q -p no:cacheprovider --arch cuda tests/test_dense_cholesky.py > "$OUT/tests_chol.txt" 2>&1
+tail -3 "$OUT/tests_chol.txt"
+
+step "full system (the body tracked), PCG one iteration per launch (compiles in ~40 s instead of ~100 s)"
+TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 240 ? $(left) : 240 )) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --frames 40 --progress --json "$OUT/bench_pipeline.json" > "$OUT/bench_pipeline.txt" 2>&1
+grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
+
+step "body fit tests on CUDA"
+timeout $(( $(left) > 10 ? $(left) - 5 : 5 )) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
+  tests/test_body_fit.py > "$OUT/tests_body_fit.txt" 2>&1
+tail -4 "$OUT/tests_body_fit.txt"
+step end
