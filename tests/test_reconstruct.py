@@ -83,6 +83,14 @@ def test_body_npz_follows_the_sequence(run):
     assert summary["body"]["frames"] == T and summary["body"]["reinitialised"] == 2
 
 
+def test_summary_counts_the_reinitialisations():
+    from tifusion.reconstruct import _reinit_text
+
+    assert _reinit_text([]) == "none"
+    assert _reinit_text([{"frame": 27, "reason": "quality"}, {"frame": 30, "reason": "periodic"}]) == \
+        "2: frame 27 (quality), frame 30 (periodic)"
+
+
 def test_ply_writer_round_trip():
     rng = np.random.default_rng(0)
     n = 50

@@ -430,6 +430,13 @@ def _encode_frames(frames_dir: Path, mp4: Path, fps: float) -> Path:
     return writer.path
 
 
+def _reinit_text(reinits: list) -> str:
+    """The summary's reinitialisation line: the count, then each one's frame and reason."""
+    if not reinits:
+        return "none"
+    return f"{len(reinits)}: " + ", ".join(f"frame {r['frame']} ({r['reason']})" for r in reinits)
+
+
 def format_summary(summary: dict) -> str:
     """A short human-readable table of a ``run.json`` summary."""
     ms = summary["ms_per_frame_median"]
@@ -437,8 +444,7 @@ def format_summary(summary: dict) -> str:
             ("frames skipped", str(len(summary["skipped"]))),
             ("median ms / frame", "-" if ms is None else f"{ms:.1f} ({summary['arch']}, {summary['device']})"),
             ("surfels / nodes", f"{summary['surfels']} / {summary['nodes']}"),
-            ("reinitialisations", ", ".join(f"{r['frame']} ({r['reason']})" for r in summary["reinitialisations"])
-             or "none"),
+            ("reinitialisations", _reinit_text(summary["reinitialisations"])),
             ("wall time", f"{summary['wall_s']:.1f} s")]
     b = summary.get("body")
     if b:
