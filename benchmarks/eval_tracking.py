@@ -76,6 +76,17 @@ def make_cut_sequence(out, first, second, before: int, gap: int, after: int, sec
     return out
 
 
+def _config(overrides):
+    """The default Config with ``SECTION.KEY=VALUE`` overrides (as ``tifusion reconstruct --set``)."""
+    from tifusion.config import Config
+
+    cfg = Config()
+    for item in overrides:
+        key, _, value = item.partition("=")
+        cfg.set(key.strip(), value.strip())
+    return cfg
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--motions", default="wave,turn,squat,walk")
@@ -85,6 +96,8 @@ def main(argv=None):
     ap.add_argument("--arch", default="auto", choices=["auto", "cuda", "cpu"])
     ap.add_argument("--mocap", default=str(DEFAULT_MOCAP), help="BVH of the walk")
     ap.add_argument("--work", default=None, help="folder for the generated sequences (default: a temp dir)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a configuration override for every run (e.g. body_fit.track_iterations=12)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -118,7 +131,7 @@ def main(argv=None):
                                      after=30, second_start=60)
             seq = open_sequence(path)
             gt = seq.gt()
-            r = Reconstructor(Config(), body, seq.intrinsics)
+            r = Reconstructor(_config(args.set), body, seq.intrinsics)
             try:
                 r.run(seq)
                 arr = r.body_arrays()
@@ -151,7 +164,7 @@ def main(argv=None):
         seq = open_sequence(path)
         gt = seq.gt()
         for mode in args.modes.split(","):
-            r = Reconstructor(Config(), body, seq.intrinsics, body_mode=mode)
+            r = Reconstructor(_config(args.set), body, seq.intrinsics, body_mode=mode)
             t0 = time.perf_counter()
             try:
                 r.run(seq)
