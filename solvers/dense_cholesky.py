@@ -96,6 +96,20 @@ def _check_block_solve(n: int) -> tuple:
 
 
 @ti.func
+def _func_damped_entry(A: ti.template(), active: ti.template(), a, b, lam, floor, eps):
+    """Entry (a, b) of the damped, masked system: A + λ(diag A + floor) + ε on the diagonal, a
+    held unknown's row and column the identity's."""
+    m = A[a, b]
+    if active[a] == 0 or active[b] == 0:
+        m = 0.0
+        if a == b:
+            m = 1.0
+    elif a == b:
+        m = m + lam * (m + floor) + eps
+    return m
+
+
+@ti.func
 def ti_masked_cholesky_solve(A: ti.template(), g: ti.template(), active: ti.template(), L: ti.template(),
                              delta: ti.template(), U: ti.template(), lam, floor, eps):
     """δ from (A + λ(diag A + floor) + ε on the diagonal) δ = −g, serially (call it from one thread).
@@ -106,14 +120,7 @@ def ti_masked_cholesky_solve(A: ti.template(), g: ti.template(), active: ti.temp
     """
     for a in range(U):
         for b in range(U):
-            m = A[a, b]
-            if active[a] == 0 or active[b] == 0:
-                m = 0.0
-                if a == b:
-                    m = 1.0
-            elif a == b:
-                m = m + lam * (m + floor) + eps
-            L[a, b] = m
+            L[a, b] = _func_damped_entry(A, active, a, b, lam, floor, eps)
     ok = 1
     for j in range(U):
         if ok == 1:
@@ -171,14 +178,7 @@ def ti_block_masked_cholesky_solve(t, BD: ti.template(), A: ti.template(), g: ti
     while i0 < U * U:
         a = i0 // U
         b = i0 % U
-        m = A[a, b]
-        if active[a] == 0 or active[b] == 0:
-            m = 0.0
-            if a == b:
-                m = 1.0
-        elif a == b:
-            m = m + lam * (m + floor) + eps
-        L[a, b] = m
+        L[a, b] = _func_damped_entry(A, active, a, b, lam, floor, eps)
         i0 += BD
     i1 = t
     while i1 < U:
