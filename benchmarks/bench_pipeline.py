@@ -52,6 +52,10 @@ def main(argv=None):
     ap.add_argument("--device-memory-gb", type=float, default=None,
                     help="Taichi's CUDA memory pool size (default: Taichi's)")
     ap.add_argument("--progress", action="store_true", help="print each frame's time as it ends")
+    ap.add_argument("--kernel-profile", action="store_true",
+                    help="Taichi's kernel profiler on: after the run, print the kernels by total device time "
+                         "over the frames after the warm-up (the profiler syncs each kernel: the frame times "
+                         "of such a run are not the figure to report)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -64,6 +68,8 @@ def main(argv=None):
     from tifusion.reconstructor import Reconstructor
 
     kw = {} if args.device_memory_gb is None else {"device_memory_GB": args.device_memory_gb}
+    if args.kernel_profile:
+        kw["kernel_profiler"] = True
     arch = tifusion.init(args.arch, **kw)
     device = "cpu"
     if arch == "cuda":
@@ -94,6 +100,9 @@ def main(argv=None):
     for i, fr in enumerate(seq.frames(prefetch=4)):
         if i >= args.frames:
             break
+        if args.kernel_profile and i == args.warmup:
+            ti.sync()
+            ti.profiler.clear_kernel_profiler_info()
         unsynced = i % 2 == 1
         rec.engine.profile = not unsynced
         counter.launches = counter.reads = 0
@@ -141,6 +150,10 @@ def main(argv=None):
     print(f"surfels {last.get('surfels')}, nodes {last.get('nodes')}; body status counts {status}")
     if peak:
         print(f"peak GPU memory of the process (nvidia-smi) {peak:.0f} MiB")
+    if args.kernel_profile:
+        ti.sync()
+        print(f"\nkernel profile: totals over the {len(synced) + len(plain)} frames after the warm-up")
+        ti.profiler.print_kernel_profiler_info("count")
     if args.json:
         out = {"device": device, "arch": arch, "size": args.size, "frames": args.frames, "motion": args.motion,
                "body_mode": args.body_mode, "median_ms": med, "frame_ms_unsynced": frame_ms,

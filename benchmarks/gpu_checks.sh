@@ -21,10 +21,21 @@ step "block Cholesky against numpy (CUDA only)"
 timeout 90 python3 -P -m pytest -q -p no:cacheprovider --arch cuda tests/test_dense_cholesky.py > "$OUT/tests_chol.txt" 2>&1
 tail -3 "$OUT/tests_chol.txt"
 
+step "generate the 640x480 wave sequence (40 frames, clothing, object, noise)"
+SEQ=${SEQ:-/tmp/tifusion_gpu_seq}
+[ -d "$SEQ" ] || python3 -c "
+from tifusion.synth.scene import SynthOptions, generate
+generate('$SEQ', SynthOptions(frames=40, width=640, height=480, motion='wave'), progress=False)"
+
 step "full system (the body tracked), PCG one iteration per launch (compiles in ~40 s instead of ~100 s)"
 TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 240 ? $(left) : 240 )) python3 benchmarks/bench_pipeline.py --arch cuda \
-  --frames 40 --progress --json "$OUT/bench_pipeline.json" > "$OUT/bench_pipeline.txt" 2>&1
+  --seq "$SEQ" --frames 40 --progress --json "$OUT/bench_pipeline.json" > "$OUT/bench_pipeline.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
+
+step "kernel profile of the full system (kernels cached by the run above)"
+TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 120 ? $(left) : 120 )) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 16 --warmup 6 --kernel-profile > "$OUT/kernel_profile.txt" 2>&1
+grep -E "^\[" "$OUT/kernel_profile.txt" | head -45
 
 step "body fit tests on CUDA"
 timeout $(( $(left) > 10 ? $(left) - 5 : 5 )) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
