@@ -46,7 +46,7 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--motion", default="wave")
-    ap.add_argument("--body-mode", default="track", choices=["track", "refine", "track+refine", "none"])
+    ap.add_argument("--body-mode", default="track", choices=["track", "refine", "track+refine", "joint", "none"])
     ap.add_argument("--seq", default=None, help="an existing sequence (else one is generated)")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--device-memory-gb", type=float, default=None,

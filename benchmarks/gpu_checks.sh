@@ -24,6 +24,7 @@ tail -3 "$OUT/tests_chol.txt"
 step "generate the 640x480 wave sequence (40 frames, clothing, object, noise)"
 SEQ=${SEQ:-/tmp/tifusion_gpu_seq}
 [ -d "$SEQ" ] || python3 -c "
+import tifusion; tifusion.init('cpu')
 from tifusion.synth.scene import SynthOptions, generate
 generate('$SEQ', SynthOptions(frames=40, width=640, height=480, motion='wave'), progress=False)"
 
@@ -32,10 +33,15 @@ TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 240 ? $(left) : 240 )) python3 bench
   --seq "$SEQ" --frames 40 --progress --json "$OUT/bench_pipeline.json" > "$OUT/bench_pipeline.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
 
+step "full system, the body pose solved jointly with the warp field (body mode joint)"
+TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 150 ? $(left) : 150 )) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 40 --body-mode joint --json "$OUT/bench_pipeline_joint.json" > "$OUT/bench_pipeline_joint.txt" 2>&1
+grep -v -E "$F" "$OUT/bench_pipeline_joint.txt" | tail -14
+
 step "kernel profile of the full system (kernels cached by the run above)"
 TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 120 ? $(left) : 120 )) python3 benchmarks/bench_pipeline.py --arch cuda \
   --seq "$SEQ" --frames 16 --warmup 6 --kernel-profile > "$OUT/kernel_profile.txt" 2>&1
-grep -E "^\[" "$OUT/kernel_profile.txt" | head -45
+grep -E "^\[" "$OUT/kernel_profile.txt" | head -40
 
 step "body fit tests on CUDA"
 timeout $(( $(left) > 10 ? $(left) - 5 : 5 )) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \

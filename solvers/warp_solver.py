@@ -344,12 +344,15 @@ class WarpSolver:
     """
 
     def __init__(self, surfels, graph, frame, options: WarpSolverOptions | None = None,
-                 pairs_per_node: int = 32, history_capacity: int = 64, pcg_unroll: int | None = None):
+                 pairs_per_node: int = 32, history_capacity: int = 64, pcg_unroll: int | None = None,
+                 extra_rows: int = 0, extra_pairs: int = 0):
         _require_taichi()
         if int(pairs_per_node) < 1:
             raise ValueError(f"WarpSolver: pairs_per_node must be >= 1, not {pairs_per_node}")
         if int(history_capacity) < 1:
             raise ValueError(f"WarpSolver: history_capacity must be >= 1, not {history_capacity}")
+        if int(extra_rows) < 0 or int(extra_pairs) < 0:
+            raise ValueError(f"WarpSolver: extra_rows and extra_pairs must be >= 0, not {extra_rows}, {extra_pairs}")
         self.surfels = surfels
         self.graph = graph
         self.frame = frame
@@ -366,17 +369,33 @@ class WarpSolver:
         self.last_result: WarpSolverResult | None = None
         n_cap = graph.capacity
         s_cap = surfels.capacity
+        #: block rows after the live nodes that a coupled solver may use (``solvers.joint_motion``:
+        #: the body pose); rows count .. count + extra_active − 1 of the system.
+        self.extra_rows = int(extra_rows)
+        #: 0-D i32: extra block rows in use this solve (0: the node twists alone).
+        self.extra_active = ti.field(ti.i32, shape=())
+        #: a coupled solver (``solvers.joint_motion.BodyCoupling``) or None: its ``begin()`` runs at
+        #: the start of ``solve``, ``after_linearize(it)`` after each assembly, ``after_step()``
+        #: after each step's update and ``finish()`` at the end (launches only).
+        self.coupling = None
+        #: (node cap, NODE_NEIGHBOURS) f32, unitless: weight of each directed ARAP edge (j, slot e)
+        #: in E_reg (1 unless a coupled solver sets them: eq. 11's on-body reweighting).
+        self.edge_weight = ti.field(ti.f32, shape=(n_cap, NODE_NEIGHBOURS))
+        self.edge_weight.fill(1.0)
+        rows_cap = n_cap + self.extra_rows
 
         #: JᵀWJ over the node twists: block row k = node k, 6×6 f32 blocks (units: metres² per
         #: radian² (ω, ω), metres per radian (ω, v), unitless (v, v)).
-        self.matrix = BlockSparseMatrix(n_cap, n_cap * int(pairs_per_node), block_size=6, dtype=ti.f32)
-        self.pcg = PCGSolver(n_cap, PCGOptions(), block_size=6, dtype=ti.f32)
+        self.matrix = BlockSparseMatrix(rows_cap, n_cap * int(pairs_per_node) + int(extra_pairs), block_size=6,
+                                        dtype=ti.f32)
+        self.pcg = PCGSolver(rows_cap, PCGOptions(), block_size=6, dtype=ti.f32)
 
-        # ---- unknowns and right-hand side: (node cap,) vec6 f32, SoA, rows < graph.count live --
+        # ---- unknowns and right-hand side: (node cap + extra rows,) vec6 f32, SoA, rows < graph.count
+        # live (then the coupled solver's extra rows) --
         #: the last step's twists ξ_k = (ω rad, v m), the PCG solution.
-        self.twist = ti.Vector.field(6, ti.f32, shape=n_cap, layout=ti.Layout.SOA)
+        self.twist = ti.Vector.field(6, ti.f32, shape=rows_cap, layout=ti.Layout.SOA)
         #: −JᵀW r of the last linearisation (metres² on ω rows, metres on v rows).
-        self.rhs = ti.Vector.field(6, ti.f32, shape=n_cap, layout=ti.Layout.SOA)
+        self.rhs = ti.Vector.field(6, ti.f32, shape=rows_cap, layout=ti.Layout.SOA)
 
         # ---- data-term scratch: one row per surfel, rows of the last linearisation ----------
         #: (surfel cap,) i32: partner pixel i·W + j, −1 when none (or i ≥ count, or c < c_min).
@@ -548,7 +567,8 @@ class WarpSolver:
 
     @ti.func
     def _func_reg_term(self, assemble, lam, mu_rot):
-        """E_reg: energy and (``assemble``) rhs and the (i, i), (j, j), (i, j) blocks of every edge;
+        """E_reg: energy and (``assemble``) rhs and the (i, i), (j, j), (i, j) blocks of every edge,
+        each weighted by ``edge_weight``;
         with ``mu_rot`` > 0 also the rotation damping μ on each live node's ω diagonal (edge
         slot 0's thread adds it, so it costs no loop of its own)."""
         G = self.graph
@@ -563,12 +583,14 @@ class WarpSolver:
                 self.matrix.add_block(j, j, D)
             if j < G.count[None]:
                 i, r, pi, pj = self._func_reg_edge(j, e)
-                if i >= 0:
-                    self.energy_reg[None] += r.dot(r)
+                we = self.edge_weight[j, e]
+                if i >= 0 and we > 0.0:
+                    self.energy_reg[None] += we * r.dot(r)
                     if assemble != 0:
                         Ji, Jj = _func_reg_jacobians(pi, pj)
-                        self.rhs[i] += -lam * (Ji.transpose() @ r)
-                        self.rhs[j] += -lam * (Jj.transpose() @ r)
+                        lw = lam * we
+                        self.rhs[i] += -lw * (Ji.transpose() @ r)
+                        self.rhs[j] += -lw * (Jj.transpose() @ r)
                         for blk in range(3):
                             A = Ji
                             B = Ji
@@ -582,7 +604,7 @@ class WarpSolver:
                             elif blk == 2:
                                 B = Jj
                                 c = j
-                            self.matrix.add_block(a, c, lam * (A.transpose() @ B))
+                            self.matrix.add_block(a, c, lw * (A.transpose() @ B))
 
     # ------------------------------------------------------------------------ kernels
 
@@ -599,15 +621,15 @@ class WarpSolver:
             self.dropped_blocks[None] = 0
             self._lambdas[0] = ti.cast(lam_data, ti.f64)
             self._lambdas[1] = ti.cast(lam_reg, ti.f64)
-        self.matrix.n_rows[None] = ti.min(G.count[None], self.matrix.capacity_rows)
+        self.matrix.n_rows[None] = ti.min(G.count[None] + self.extra_active[None], self.matrix.capacity_rows)
         if zero_blocks != 0:
             self.matrix.dropped[None] = 0
         self.energy_data[None] = 0.0
         self.energy_reg[None] = 0.0
         self.pairs[None] = 0
         # rhs = 0 and (zero_blocks) the stored blocks = 0, in one loop (one device task)
-        for t in range(ti.static(max(G.capacity, self.matrix.capacity_pairs))):
-            if t < G.capacity:
+        for t in range(ti.static(max(self.matrix.capacity_rows, self.matrix.capacity_pairs))):
+            if t < self.matrix.capacity_rows:
                 self.rhs[t] = ti.Vector([0.0] * 6)
             if zero_blocks != 0 and t < self.matrix.n_pairs[None] and t < self.matrix.capacity_pairs:
                 self.matrix.blocks[t] = ti.Matrix.zero(self.matrix.dtype, 6, 6)
@@ -644,7 +666,7 @@ class WarpSolver:
         q̂_k ← normalise(dq_from_twist(ξ_k) q̂_k)."""
         self.pcg._func_close_cg2(n_pcg, tol2, 1)
         G = self.graph
-        for k in range(G.capacity):
+        for k in range(ti.static(self.twist.shape[0])):
             if k < self.pcg.n[None]:
                 self.twist[k] = ti.cast(self.pcg.x[k], ti.f32)
             if k < G.count[None]:
@@ -754,12 +776,21 @@ class WarpSolver:
         if n_gn + 1 > self.history_capacity:
             raise ValueError(f"WarpSolver.solve: {n_gn} iterations need a history of {n_gn + 1} "
                              f"> history_capacity {self.history_capacity}")
+        c = self.coupling
+        if c is not None:
+            c.begin()
         for it in range(n_gn):                                # launches only, no host read
             if it == 0:
                 self.matrix.clear(None)                       # a new pattern each frame
             self._linearize(o, it, True, zero_blocks=it > 0)  # later steps keep the pattern
+            if c is not None:
+                c.after_linearize(it)
             self._step(o)
+            if c is not None:
+                c.after_step()
         self._linearize(o, n_gn, False)                       # the final state's energy
+        if c is not None:
+            c.finish(n_gn)
         self._kernel_finish()
         self.last_result = None
         if not read:

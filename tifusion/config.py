@@ -43,11 +43,12 @@ def _sections():
     from tifusion.solvers.body_binding import BodyBindingOptions
     from tifusion.solvers.body_fit import BodyFitOptions
     from tifusion.solvers.body_refine import BodyRefineOptions
+    from tifusion.solvers.joint_motion import JointMotionOptions
 
     sections = [("preprocess", PreprocessOptions), ("rigid_icp", RigidICPOptions), ("warp", WarpOptions),
                 ("graph", GraphBuildOptions), ("pcg", PCGOptions), ("fusion", FusionOptions),
                 ("body_knn", KNNOptions), ("body_fit", BodyFitOptions), ("body_refine", BodyRefineOptions),
-                ("body_binding", BodyBindingOptions)]
+                ("body_binding", BodyBindingOptions), ("joint_motion", JointMotionOptions)]
     try:
         from tifusion.solvers.warp_solver import WarpSolverOptions
 

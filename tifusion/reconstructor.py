@@ -48,8 +48,10 @@ STATUS_REINITIALISED = "reinitialised"
 STATUS_SKIPPED = "skipped"
 #: ``body_mode`` values: "track" fits the body to each frame's person points warm-started from
 #: the last frame (``BodyFitter.track``); "refine" refines it against the fused live surfels
-#: (``BodyRefiner``); "track+refine" does both, in that order.
-BODY_MODES = ("track", "refine", "track+refine")
+#: (``BodyRefiner``); "track+refine" does both, in that order; "joint" solves θ and t inside the
+#: warp field's Gauss–Newton solve (``solvers.joint_motion``), with on-body nodes sampled on the
+#: body and bound to it.
+BODY_MODES = ("track", "refine", "track+refine", "joint")
 #: Tracked frames whose objectives the quality monitor's median is taken over.
 REFIT_WINDOW = 10
 
@@ -87,21 +89,30 @@ class Reconstructor:
         from .surfel_fusion import SurfelFusion
 
         self.config = config or Config()
+        if body_mode not in BODY_MODES:
+            raise ValueError(f"Reconstructor: body_mode must be one of {BODY_MODES}, not {body_mode!r}")
+        extra = (0, 0)
+        self.use_body = bool(body)
+        self.model = _model_of(model) if self.use_body else None
+        if self.use_body and body_mode == "joint":
+            from .solvers.joint_motion import body_block_rows
+
+            m = body_block_rows(3 * self.model.num_joints + self.model.num_betas + 3)
+            cap = int(self.config.capacity.nodes)
+            extra = (m, m * min(cap, self.model.num_vertices) + m)
         if body:
             # The point grids of the graph builder and the three body solvers, created while SNode ids are low (see
             # tifusion.fields.sparse: sparse grids past the first 1024 ids corrupt the runtime).
             from .fields.hashgrid import PointHashGrid
 
             PointHashGrid.reserve(4)
-        self.engine = SurfelFusion(self.config, intrinsics, profile=profile)
-        self.use_body = bool(body)
-        self.model = _model_of(model) if self.use_body else None
+        self.engine = SurfelFusion(self.config, intrinsics, profile=profile, solver_extra_rows=extra[0],
+                                   solver_extra_pairs=extra[1])
+        self._coupling = None
         self._fit_options = fit_options
         self._refine_options = refine_options
         self._binding_options = binding_options
         self._fitter = self._refiner = self._binder = None
-        if body_mode not in BODY_MODES:
-            raise ValueError(f"Reconstructor: body_mode must be one of {BODY_MODES}, not {body_mode!r}")
         #: how the body follows a frame (``BODY_MODES``)
         self.body_mode = body_mode
         #: a tracked frame whose objective exceeds this × the recent median is fitted again
@@ -232,6 +243,11 @@ class Reconstructor:
                                     frame=e.frame)
         self._binder = BodyBinder(e.surfels, self.model.fields, e.builder,
                                   self._binding_options or getattr(c, "body_binding", None) or BodyBindingOptions())
+        if self.body_mode == "joint" and e.solver is not None:
+            from .solvers.joint_motion import BodyCoupling, JointMotionOptions
+
+            self._coupling = BodyCoupling(e.solver, self._fitter, self._binder,
+                                          getattr(c, "joint_motion", None) or JointMotionOptions())
 
     def _record(self, frame, status, t_ms):
         b, p, tr = self.body_params
@@ -249,9 +265,21 @@ class Reconstructor:
         self.model.pose_fields(*self.body_params)        # the body fields posed at the fit
         n = self.engine.surfels.live_count()
         if n:
-            self._binder.classify_and_bind(0, n)
+            self._bind_all(n)
         log.info("body fitted at frame %s from the %s start (residual %.4g, %d points)",
                  getattr(frame, "index", "?"), res.hypothesis, res.residual, res.points)
+
+    def _bind_all(self, n: int) -> None:
+        """Bind surfel rows 0..n−1 to the body posed in the reference frame; in "joint" mode also
+        rebuild the graph with on-body nodes on the body (``BodyBinder.initialise``) and re-warp."""
+        if self._coupling is None:
+            self._binder.classify_and_bind(0, n)
+            return
+        if self._binder.sampling is None:
+            self._binder.prepare()
+        self._binder.initialise(0, n, node_init=None)
+        self.engine._rewarp()
+        self._coupling.attach()
 
     def _x(self, params):
         b, p, tr = params
@@ -279,13 +307,16 @@ class Reconstructor:
         starting poses plus the last good body) and the frame is recorded "reinitialised"."""
         mode = self.body_mode
         b, p, tr = self.body_params
-        if mode in ("track", "track+refine"):
+        if mode in ("track", "track+refine", "joint"):
             if self.body_records and self.body_records[-1]["status"] == STATUS_SKIPPED:
                 return self._refit(frame, "the person was out of view")
             kp = getattr(frame, "keypoints", None)
             try:
-                res = self._fitter.track(self.engine.frame, self._x(self.body_params), keypoints=kp,
-                                         before=self._x_before)
+                if mode == "joint":
+                    res = self._joint_result()
+                else:
+                    res = self._fitter.track(self.engine.frame, self._x(self.body_params), keypoints=kp,
+                                             before=self._x_before)
             except ValueError as exc:              # too few person points: the body stays as it was
                 log.warning("frame %s: body not tracked: %s", getattr(frame, "index", "?"), exc)
                 self._x_before = None
@@ -305,6 +336,21 @@ class Reconstructor:
         self.body_params = (np.asarray(b, np.float64), np.asarray(p, np.float64), np.asarray(tr, np.float64))
         return STATUS_TRACKED
 
+    def _joint_result(self):
+        """The body the joint solve of this frame left (``BodyFitResult``); ValueError when the
+        frame had too few person points (the solve then ran on the node twists alone)."""
+        from .solvers.body_fit import PREVIOUS, BodyFitResult
+
+        c = self._coupling
+        if c.last_error is not None:
+            raise ValueError(c.last_error)
+        r = c.result()
+        x = r["x"]
+        K, B = self.model.num_joints, self.model.num_betas
+        return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(), trans=x[3 * K + B:].copy(),
+                             residual=r["e_body"], hypothesis=PREVIOUS, residuals={PREVIOUS: r["e_body"]},
+                             points=self._fitter.num_points)
+
     def process(self, frame) -> dict:
         """Advance one frame (a ``tifusion.io.Frame``); the engine's dict plus ``body`` (ms) and
         ``body_status``."""
@@ -320,7 +366,13 @@ class Reconstructor:
                     raise ValueError("Reconstructor: intrinsics are needed (pass them to the constructor)")
                 e._build(e.intrinsics)
             self._build_body()
+        if self._coupling is not None and self._coupling.attached and self.body_params is not None:
+            # the joint solve starts from the constant-velocity prediction of the body
+            self._coupling.set_start(self._fitter.predict(self._x(self.body_params), self._x_before),
+                                     keypoints=getattr(frame, "keypoints", None))
         info = self.engine.process(frame)
+        if self._coupling is not None:
+            self._coupling.restore_fitter()
         if not self.use_body:
             return info
         t0 = time.perf_counter()
@@ -339,7 +391,7 @@ class Reconstructor:
             # after the surfel model was rebuilt
             if "reinit_reason" in info:
                 if info["surfels"]:
-                    self._binder.classify_and_bind(0, int(info["surfels"]))
+                    self._bind_all(int(info["surfels"]))
             elif info.get("append_count"):
                 self._binder.classify_and_bind(int(info["append_start"]), int(info["append_count"]))
         ms = 1e3 * (time.perf_counter() - t0)

@@ -218,8 +218,12 @@ class SurfelFusion:
     ``self.surfels``, ``self.graph`` and ``self.frame``. ``run(sequence)`` loops.
     """
 
-    def __init__(self, config: Config | None = None, intrinsics=None, profile: bool = False):
+    def __init__(self, config: Config | None = None, intrinsics=None, profile: bool = False,
+                 solver_extra_rows: int = 0, solver_extra_pairs: int = 0):
         self.config = config or Config()
+        #: block rows (and block pairs) the warp solver keeps for a coupled solver's unknowns
+        #: (``solvers.joint_motion``: the body pose); 0 for the node twists alone.
+        self._extra = (int(solver_extra_rows), int(solver_extra_pairs))
         #: sync the device after each stage so per-stage times are device times (benchmarks)
         self.profile = bool(profile)
         self.intrinsics = intrinsics
@@ -278,7 +282,8 @@ class SurfelFusion:
         try:
             from tifusion.solvers.warp_solver import WarpSolver
 
-            self.solver = WarpSolver(self.surfels, self.graph, self.frame, c.warp_solver)
+            self.solver = WarpSolver(self.surfels, self.graph, self.frame, c.warp_solver,
+                                     extra_rows=self._extra[0], extra_pairs=self._extra[1])
         except ImportError:
             log.warning("the non-rigid warp solver is not available: tracking is rigid only")
         self._built = True
