@@ -7,9 +7,13 @@ Each motion's sequence is generated with the defaults of ``SynthOptions`` (garme
 floor, wall, Kinect noise, BODY_25 keypoints); ``walk`` is the CMU clip 131_01 read from
 ``--mocap`` (skipped when absent); ``cut`` is the forced failure: 30 frames of the wave, 10
 frames of empty depth, then the person in another pose (the ``arms`` motion from its arms-up
-phase), reporting where the body was fitted again and the first frame back within 5 cm. Each ``--modes`` entry is a ``Reconstructor.body_mode``
-("track": the body fitted to each frame warm-started from the last; "refine": the body refined
-on the fused live surfels; "track+refine": both). Per sequence and mode it prints the metrics of
+phase), reporting where the body was fitted again and the first frame back within 5 cm (run in
+the first of ``--modes``). Each ``--modes`` entry is a ``Reconstructor.body_mode`` ("joint": θ
+and t solved inside the warp field's Gauss–Newton solve; "track": the surfel core with the body
+fitted to each frame warm-started from the last, the two independent; "refine": the body
+refined on the fused live surfels; "track+refine": both) or "body-only", the ablation without
+the warp field: the body tracked as in "track", and the posed body mesh taken as the model for
+the surface error. Per sequence and mode it prints the metrics of
 BodyFusionVicon (the mean over frames of the per-frame maximum joint error), the mean joint
 error, the worst frame's maximum (cm), the refits (over all joints, and again over the "core"
 joints: without the finger, thumb and toe ends, ``END_JOINTS``), and the fused model's surface error: the
@@ -131,7 +135,8 @@ def main(argv=None):
                                      after=30, second_start=60)
             seq = open_sequence(path)
             gt = seq.gt()
-            r = Reconstructor(_config(args.set), body, seq.intrinsics)
+            cut_mode = next((m for m in args.modes.split(",") if m != "body-only"), "track")
+            r = Reconstructor(_config(args.set), body, seq.intrinsics, body_mode=cut_mode)
             try:
                 r.run(seq)
                 arr = r.body_arrays()
@@ -144,7 +149,7 @@ def main(argv=None):
                        gt["joints"][where[int(f)]]).all()}
             refit = [f for f in sorted(rec) if f >= back and rec[f][0] == "reinitialised"]
             ok = [f for f in sorted(rec) if f >= back and rec[f][1] <= 5.0]
-            row = {"motion": "cut", "mode": "track", "return_frame": back,
+            row = {"motion": "cut", "mode": cut_mode, "return_frame": back,
                    "refit_at": refit[0] if refit else None, "first_within_5cm": ok[0] if ok else None,
                    "errors_after_return_cm": [round(rec[f][1], 2) for f in sorted(rec) if back <= f < back + 10],
                    "status_after_return": [rec[f][0] for f in sorted(rec) if back <= f < back + 10]}
@@ -164,12 +169,15 @@ def main(argv=None):
         seq = open_sequence(path)
         gt = seq.gt()
         for mode in args.modes.split(","):
-            r = Reconstructor(_config(args.set), body, seq.intrinsics, body_mode=mode)
+            r = Reconstructor(_config(args.set), body, seq.intrinsics,
+                              body_mode="track" if mode == "body-only" else mode)
             t0 = time.perf_counter()
             try:
                 r.run(seq)
                 arr = r.body_arrays()
                 live = r.live_surfels()["position"].astype(np.float64)
+                if mode == "body-only":          # the ablation without the warp field: the body is the model
+                    live = np.asarray(r.body_mesh()[0], np.float64)
             finally:
                 r.release()
             wall = time.perf_counter() - t0

@@ -43,6 +43,11 @@ TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 120 ? $(left) : 120 )) python3 bench
   --seq "$SEQ" --frames 16 --warmup 6 --kernel-profile > "$OUT/kernel_profile.txt" 2>&1
 grep -E "^\[" "$OUT/kernel_profile.txt" | head -40
 
+step "joint motion tests on CUDA (the one-block triangular solves)"
+timeout $(( $(left) < 200 ? $(left) : 200 )) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
+  tests/test_joint_motion.py > "$OUT/tests_joint.txt" 2>&1
+tail -4 "$OUT/tests_joint.txt"
+
 step "body fit tests on CUDA"
 timeout $(( $(left) > 10 ? $(left) - 5 : 5 )) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
   tests/test_body_fit.py > "$OUT/tests_body_fit.txt" 2>&1

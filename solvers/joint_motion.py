@@ -55,8 +55,8 @@ import taichi as ti
 from tifusion.fields.graph import NODE_NEIGHBOURS
 
 from .body_binding import ti_skin_weight_distance2
-from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
-                             ti_masked_cholesky_solve)
+from .dense_cholesky import (SOLVE_BLOCK, _block_sync, block_solve_available, block_solve_works,
+                             ti_block_masked_cholesky_solve, ti_masked_cholesky_solve)
 from .dualquat import ti_dq_transform_point, ti_twist_point_jacobian
 
 #: ``history`` columns: E_bind (m², without λ), E_body (the fitter's objective at σ, without λ).
@@ -165,6 +165,8 @@ class BodyCoupling:
         self.gb = ti.field(ti.f64, shape=U)
         self.L = ti.field(ti.f64, shape=(U, U))
         self.tmp = ti.field(ti.f64, shape=U)
+        #: (U,) f64: the body rows' rhs −L⁻¹ g_b.
+        self.rb = ti.field(ti.f64, shape=U)
         self.dy = ti.field(ti.f64, shape=U)
         self.flag = ti.field(ti.i32, shape=())
         self.ok = ti.field(ti.i32, shape=())
@@ -284,7 +286,10 @@ class BodyCoupling:
     def after_step(self) -> None:
         """After the PCG and the node update: Δy = L⁻ᵀ Δz, y += Δy."""
         if self.active:
-            self._kernel_update()
+            if self.block_solve:
+                self._kernel_update_block()
+            else:
+                self._kernel_update()
 
     def finish(self, it: int) -> None:
         """After the last step: E_body and E_bind of the final state into the history."""
@@ -414,22 +419,58 @@ class BodyCoupling:
                     s += ti.cast(self.jx[3 * k + d, a] * r[d], ti.f64)
             self.gb[a] = lam_body * self.fitter.g[a] - lam_bind * s
 
+    @ti.func
+    def _func_rhs_start(self, i):
+        """−g_b[i] on the free unknowns while the factor is good, else 0 (the forward solve's start)."""
+        s = -self.gb[i]
+        if self.fitter.active[i] == 0 or self.ok[None] != 1:
+            s = 0.0
+        return s
+
     @ti.kernel
     def _kernel_factor(self, mu: ti.f64, floor: ti.f64):
-        """L Lᵀ = C + μ(diag C + floor) (held unknowns: identity), in one thread."""
+        """L Lᵀ = C + μ(diag C + floor) (held unknowns: identity) and the body rows' rhs
+        rb = −L⁻¹ g_b, in one thread (the CPU's version)."""
+        U = ti.static(self.U)
         for _ in range(1):
             self.ok[None] = ti_masked_cholesky_solve(self.C, self.gb, self.fitter.active, self.L, self.tmp,
-                                                     ti.static(self.U), mu, floor, 1e-12)
+                                                     U, mu, floor, 1e-12)
+            for i in range(U):
+                s = self._func_rhs_start(i)
+                for m in range(i):
+                    s -= self._func_lij(i, m) * self.rb[m]
+                self.rb[i] = s / self._func_lii(i)
 
     @ti.kernel
     def _kernel_factor_block(self, mu: ti.f64, floor: ti.f64):
-        """``_kernel_factor`` by one CUDA thread block."""
-        ti.loop_config(block_dim=SOLVE_BLOCK)
-        for t in range(SOLVE_BLOCK):
-            ok = ti_block_masked_cholesky_solve(t, SOLVE_BLOCK, self.C, self.gb, self.fitter.active, self.L,
-                                                self.tmp, ti.static(self.U), mu, floor, 1e-12, self.flag)
+        """``_kernel_factor`` by one CUDA thread block (the forward solve column by column)."""
+        U = ti.static(self.U)
+        BD = ti.static(SOLVE_BLOCK)
+        ti.loop_config(block_dim=BD)
+        for t in range(BD):
+            ok = ti_block_masked_cholesky_solve(t, BD, self.C, self.gb, self.fitter.active, self.L,
+                                                self.tmp, U, mu, floor, 1e-12, self.flag)
             if t == 0:
                 self.ok[None] = ok
+            i0 = t
+            while i0 < U:
+                r0 = -self.gb[i0]
+                if self.fitter.active[i0] == 0 or ok != 1:
+                    r0 = 0.0
+                self.rb[i0] = r0
+                i0 += BD
+            _block_sync()
+            for k in range(U):
+                if t == 0:
+                    self.rb[k] = self.rb[k] / ti.select(ok == 1, self.L[k, k], ti.cast(1.0, ti.f64))
+                _block_sync()
+                yk = self.rb[k]
+                i = k + 1 + t
+                while i < U:
+                    if ok == 1:
+                        self.rb[i] = self.rb[i] - self.L[i, k] * yk
+                    i += BD
+                _block_sync()
 
     @ti.func
     def _func_lii(self, i):
@@ -442,8 +483,8 @@ class BodyCoupling:
     @ti.kernel
     def _kernel_whiten(self, lam: ti.f32):
         """The whitened coupling blocks −λ J_nᵀ (L⁻¹ Jxᵀ)ᵀ, the body rows' identity blocks and
-        rhs −L⁻¹ g_b (module docstring). A failed factorisation (``ok`` 0) leaves the body
-        unknowns out of this step: L is taken as the identity and the body rows are zeroed."""
+        rhs rb = −L⁻¹ g_b (module docstring). A failed factorisation (``ok`` 0) leaves the body
+        unknowns out of this step: the coupling and the body rhs are zero."""
         G = self.graph
         U = ti.static(self.U)
         M = ti.static(self.M)
@@ -471,41 +512,70 @@ class BodyCoupling:
                 self.warp.matrix.add_block(k, base + m, -lam * (Jn.transpose() @ W))
         for m in range(M):
             self.warp.matrix.add_block(base + m, base + m, ti.Matrix.identity(ti.f32, 6))
-        for _ in range(1):                   # rhs: −L⁻¹ g_b, forward substitution
-            for i in range(U):
-                s = -self.gb[i]
-                if self.fitter.active[i] == 0 or self.ok[None] != 1:
-                    s = 0.0
-                for m in range(i):
-                    s -= self._func_lij(i, m) * self.tmp[m]
-                self.tmp[i] = s / self._func_lii(i)
-            for m in range(M):
-                v = ti.Vector([0.0] * 6)
-                for b in ti.static(range(6)):
-                    c = 6 * m + b
-                    if c < U:
-                        v[b] = ti.cast(self.tmp[c], ti.f32)
-                self.warp.rhs[base + m] = v
+            v = ti.Vector([0.0] * 6)
+            for b in ti.static(range(6)):
+                c = 6 * m + b
+                if c < U:
+                    v[b] = ti.cast(self.rb[c], ti.f32)
+            self.warp.rhs[base + m] = v
+
+    @ti.func
+    def _func_dz(self, base, i):
+        """Δz_i: entry i of the solution's body rows."""
+        z = self.warp.twist[base + i // 6]
+        s = ti.cast(0.0, ti.f64)
+        for b in ti.static(range(6)):
+            if i % 6 == b:
+                s = ti.cast(z[b], ti.f64)
+        return s
 
     @ti.kernel
     def _kernel_update(self):
-        """Δy = L⁻ᵀ Δz (Δz: the solution's body rows), y += Δy on the free unknowns."""
+        """Δy = L⁻ᵀ Δz (Δz: the solution's body rows), y += Δy on the free unknowns; one thread."""
         U = ti.static(self.U)
         base = self.graph.count[None]
         for _ in range(1):
             for ii in range(U):
                 i = U - 1 - ii
-                z = self.warp.twist[base + i // 6]
-                s = ti.cast(0.0, ti.f64)
-                for b in ti.static(range(6)):
-                    if i % 6 == b:
-                        s = ti.cast(z[b], ti.f64)
+                s = self._func_dz(base, i)
                 for m in range(i + 1, U):
                     s -= self._func_lij(m, i) * self.dy[m]
                 self.dy[i] = s / self._func_lii(i)
             for i in range(U):
                 if self.fitter.active[i] != 0 and self.ok[None] == 1:
                     self.fitter.x_cur[i] += self.dy[i]
+
+    @ti.kernel
+    def _kernel_update_block(self):
+        """``_kernel_update`` by one CUDA thread block (the backward solve column by column)."""
+        U = ti.static(self.U)
+        BD = ti.static(SOLVE_BLOCK)
+        base = self.graph.count[None]
+        ti.loop_config(block_dim=BD)
+        for t in range(BD):
+            ok = self.ok[None]
+            i0 = t
+            while i0 < U:
+                self.dy[i0] = self._func_dz(base, i0)
+                i0 += BD
+            _block_sync()
+            for kk in range(U):
+                k = U - 1 - kk
+                if t == 0:
+                    self.dy[k] = self.dy[k] / ti.select(ok == 1, self.L[k, k], ti.cast(1.0, ti.f64))
+                _block_sync()
+                xk = self.dy[k]
+                i = t
+                while i < k:
+                    if ok == 1:
+                        self.dy[i] = self.dy[i] - self.L[k, i] * xk
+                    i += BD
+                _block_sync()
+            i1 = t
+            while i1 < U:
+                if self.fitter.active[i1] != 0 and ok == 1:
+                    self.fitter.x_cur[i1] += self.dy[i1]
+                i1 += BD
 
     @ti.kernel
     def _kernel_pack(self):

@@ -104,10 +104,19 @@ class PipelineOptions:
     this is skipped with a logged warning (no person in view, a blank or cut-off frame): the
     model is left as it was. 0.005 = 1536 pixels at 640x480."""
 
+    body_mode: str = "track"
+    """How the body follows each frame after the first (``tifusion.Reconstructor``): "track"
+    fits it to the frame's person points warm-started from the last frame; "joint" solves θ and
+    the root translation inside the warp field's Gauss–Newton solve, with on-body nodes on the
+    body (section ``joint_motion``); "refine" refines it on the fused surfels; "track+refine"."""
+
     def validate(self) -> "PipelineOptions":
         if not 0.0 <= self.min_foreground_fraction < 1.0:
             raise ValueError("PipelineOptions.min_foreground_fraction must be in [0, 1), not "
                              f"{self.min_foreground_fraction!r}")
+        if self.body_mode not in ("track", "refine", "track+refine", "joint"):
+            raise ValueError(f"PipelineOptions.body_mode must be track, joint, refine or track+refine, "
+                             f"not {self.body_mode!r}")
         for name in ("reinit_every", "reinit_min_gap", "solver_confident_after"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 0:

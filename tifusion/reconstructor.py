@@ -85,10 +85,12 @@ class Reconstructor:
 
     def __init__(self, config: Config | None = None, model="builtin", intrinsics=None, body: bool = True,
                  fit_options=None, refine_options=None, binding_options=None, profile: bool = False,
-                 body_mode: str = "track", refit_factor: float = 3.0):
+                 body_mode: str | None = None, refit_factor: float = 3.0):
         from .surfel_fusion import SurfelFusion
 
         self.config = config or Config()
+        if body_mode is None:
+            body_mode = self.config.pipeline.body_mode
         if body_mode not in BODY_MODES:
             raise ValueError(f"Reconstructor: body_mode must be one of {BODY_MODES}, not {body_mode!r}")
         extra = (0, 0)
@@ -175,6 +177,10 @@ class Reconstructor:
                      "residuals": [float(v) for v in self._residuals],
                      "x_before": None if self._x_before is None else np.asarray(self._x_before, np.float64),
                      "last_residual": None if self.last_body_residual is None else float(self.last_body_residual)}
+        if self._coupling is not None:
+            # "joint": which nodes are bound to which body vertex (E_bind), and whether it is on
+            d["body"]["node_body_vertex"] = self._binder.node_body_vertex.to_numpy()
+            d["body"]["joint_attached"] = bool(self._coupling.attached)
         return d
 
     def load_state_dict(self, d: dict) -> None:
@@ -216,6 +222,14 @@ class Reconstructor:
         self.last_body_residual = body.get("last_residual")
         if self.use_body and self.body_params is not None:
             self.model.forward(*self.body_params)          # the body fields posed as saved
+        if self._coupling is not None:
+            nbv = body.get("node_body_vertex")
+            if nbv is not None:
+                self._binder.node_body_vertex.from_numpy(np.asarray(nbv, np.int32))
+            if body.get("joint_attached"):
+                self._coupling.attach()
+            else:
+                self._coupling.detach()
 
     def live_surfels(self) -> dict:
         """numpy copies of the live surfels (``SurfelFusion.live_surfels``)."""
