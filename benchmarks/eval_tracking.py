@@ -11,9 +11,9 @@ phase), reporting where the body was fitted again and the first frame back withi
 the first of ``--modes``). Each ``--modes`` entry is a ``Reconstructor.body_mode`` ("joint": θ
 and t solved inside the warp field's Gauss–Newton solve; "track": the surfel core with the body
 fitted to each frame warm-started from the last, the two independent; "refine": the body
-refined on the fused live surfels; "track+refine": both) or "body-only", the ablation without
-the warp field: the body tracked as in "track", and the posed body mesh taken as the model for
-the surface error. Per sequence and mode it prints the metrics of
+refined on the fused live surfels; "track+refine": both). A "track" run also yields the
+ablation without the warp field, row "body-only": its body is the body tracked alone (it never
+reads the surfels), with the posed body mesh as the model for the surface error. Per sequence and mode it prints the metrics of
 BodyFusionVicon (the mean over frames of the per-frame maximum joint error), the mean joint
 error, the worst frame's maximum (cm), the refits (over all joints, and again over the "core"
 joints: without the finger, thumb and toe ends, ``END_JOINTS``), and the fused model's surface error: the
@@ -135,7 +135,7 @@ def main(argv=None):
                                      after=30, second_start=60)
             seq = open_sequence(path)
             gt = seq.gt()
-            cut_mode = next((m for m in args.modes.split(",") if m != "body-only"), "track")
+            cut_mode = args.modes.split(",")[0]
             r = Reconstructor(_config(args.set), body, seq.intrinsics, body_mode=cut_mode)
             try:
                 r.run(seq)
@@ -169,15 +169,13 @@ def main(argv=None):
         seq = open_sequence(path)
         gt = seq.gt()
         for mode in args.modes.split(","):
-            r = Reconstructor(_config(args.set), body, seq.intrinsics,
-                              body_mode="track" if mode == "body-only" else mode)
+            r = Reconstructor(_config(args.set), body, seq.intrinsics, body_mode=mode)
             t0 = time.perf_counter()
             try:
                 r.run(seq)
                 arr = r.body_arrays()
                 live = r.live_surfels()["position"].astype(np.float64)
-                if mode == "body-only":          # the ablation without the warp field: the body is the model
-                    live = np.asarray(r.body_mesh()[0], np.float64)
+                body_vertices = np.asarray(r.body_mesh()[0], np.float64)
             finally:
                 r.release()
             wall = time.perf_counter() - t0
@@ -200,6 +198,14 @@ def main(argv=None):
                    "surface_median_mm": float(np.median(surf)), "s_per_frame": wall / max(len(idx), 1)}
             rows.append(row)
             print(json.dumps(row), flush=True)
+            if mode == "track":
+                # The ablation without the warp field: "track"'s body never reads the surfels, so the
+                # body tracked alone is this run's body; its model is the posed body mesh.
+                bs = 1e3 * point_mesh_distance(body_vertices[:: max(1, len(body_vertices) // 2000)],
+                                               gt_body.vertices.astype(np.float64), body.faces)
+                row = dict(row, mode="body-only", surface_median_mm=float(np.median(bs)))
+                rows.append(row)
+                print(json.dumps(row), flush=True)
     print(f"\nbody tracking — {ti.lang.impl.current_cfg().arch}, {time.strftime('%Y-%m-%d')}, "
           f"{args.frames} frames {w}x{h}")
     print(f"{'motion':8s} {'mode':13s} {'mean max cm':>11s} {'mean cm':>8s} {'worst cm':>9s} {'>10cm':>6s} "

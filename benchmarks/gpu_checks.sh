@@ -38,9 +38,14 @@ TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 150 ? $(left) : 150 )) python3 bench
   --seq "$SEQ" --frames 40 --body-mode joint --json "$OUT/bench_pipeline_joint.json" > "$OUT/bench_pipeline_joint.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline_joint.txt" | tail -14
 
+step "full system with Taichi's memory pool at 0.35 GB (peak process memory)"
+TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 70 ? $(left) : 70 )) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 16 --device-memory-gb 0.35 --json "$OUT/bench_pipeline_mem035.json" > "$OUT/bench_pipeline_mem035.txt" 2>&1
+grep -v -E "$F" "$OUT/bench_pipeline_mem035.txt" | tail -4
+
 step "kernel profile of the full system (kernels cached by the run above)"
-TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 120 ? $(left) : 120 )) python3 benchmarks/bench_pipeline.py --arch cuda \
-  --seq "$SEQ" --frames 16 --warmup 6 --kernel-profile > "$OUT/kernel_profile.txt" 2>&1
+TIFUSION_PCG_UNROLL=1 timeout $(( $(left) < 90 ? $(left) : 90 )) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 12 --warmup 4 --kernel-profile > "$OUT/kernel_profile.txt" 2>&1
 grep -E "^\[" "$OUT/kernel_profile.txt" | head -40
 
 step "joint motion tests on CUDA (the one-block triangular solves)"

@@ -16,7 +16,7 @@ from tifusion.config import Config
 from tifusion.io import open_sequence
 from tifusion.reconstructor import STATUS_TRACKED, Reconstructor
 from tifusion.solvers.body_fit import BodyFitOptions
-from tifusion.solvers.dualquat import np_dq_transform_point
+from tifusion.solvers.dualquat import np_dq_from_twist, np_dq_mul, np_dq_transform_point
 from tifusion.solvers.joint_motion import JointMotionOptions, body_block_rows, np_huber_edge_weight
 from tifusion.synth.scene import SynthOptions, generate
 
@@ -137,6 +137,31 @@ def test_bind_rows_and_jacobians_against_numpy(run, lin):
     assert err.max() <= 2e-3 * max(np.abs(fd).max(), 1e-3) + 1e-5, err.max()
     np.testing.assert_allclose(jx[:, :, 3 * K + B:], np.broadcast_to(np.eye(3), (on.size, 3, 3)), atol=0)
     assert np.all(jx[:, :, 3 * K: 3 * K + B] == 0.0)     # β is held within a frame
+
+
+def test_bind_node_jacobian_against_finite_differences(run, lin):
+    """∂r_k/∂ξ_k of E_bind (the twist applied on the left of node k's transform, as the update
+    does) against central differences of the re-transformed node, float64; this is the 3×6
+    block the assembled system uses (checked against it in test_whitened_system_matches_numpy)."""
+    r = run["r"]
+    s = lin["sys"]
+    g = r.graph.to_numpy()
+    h = 1e-6
+    for k in s["on"][:: max(1, s["on"].size // 25)]:
+        dq = g["dq"][k].astype(np.float64)
+        gk = g["ref_pos"][k].astype(np.float64)
+        p = np_dq_transform_point(dq, gk)
+        Jn = np.zeros((3, 6))
+        Jn[:, :3] = -np.array([[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]])
+        Jn[:, 3:] = np.eye(3)
+        fd = np.zeros((3, 6))
+        for c in range(6):
+            e = np.zeros(6)
+            e[c] = h
+            plus = np_dq_transform_point(np_dq_mul(np_dq_from_twist(e), dq), gk)
+            minus = np_dq_transform_point(np_dq_mul(np_dq_from_twist(-e), dq), gk)
+            fd[:, c] = (plus - minus) / (2 * h)
+        np.testing.assert_allclose(Jn, fd, atol=1e-6)
 
 
 def test_whitened_system_matches_numpy(run, lin):
