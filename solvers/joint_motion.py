@@ -71,10 +71,15 @@ class JointMotionOptions:
     lambda_bind: float = 1.0
     """Weight of E_bind (ALGORITHM.md eq. 9), unitless (E_bind in metres²)."""
 
-    lambda_body: float = 1000.0
+    lambda_body: float = 1e5
     """Weight of E_body, unitless. E_body is the body fitter's objective: its point terms are
-    means over the points and body samples (about 1e-4 m² for a good fit), while E_data sums its
-    pairs; 1000 weighs the body layer like about a thousand surfel pairs."""
+    means over the points and body samples (about 1e-4 m² for a good fit), while E_data and
+    E_bind sum their pairs and nodes. Chosen 2026-12-20 on the 640x480 wave and squat (first 40
+    frames, ``track_first`` on; the mean of the per-frame maximum joint error): at 1e3 (a body
+    layer weighed like about a thousand surfel pairs) and 1e4 E_bind drags a waving hand or a
+    bending leg along with nodes that lost it (wave 25 cm / squat 19 cm by frames 12–27; also
+    at 1e3 with λ_bind 0.05 or a body damping of 1); at 1e5 the body keeps to its own data
+    (wave ≤ 3.1 cm, squat ≤ 5.3 cm over the 40 frames) and E_bind moves the nodes to it."""
 
     huber_delta: float = 0.2
     """δ of eq. 11's reweighting of on-body ARAP edges by the skinning-weight difference d² of
@@ -92,6 +97,15 @@ class JointMotionOptions:
 
     sigma_end: float = 0.015
     """Scale of the body rows at the last step (and of the reported objective), metres."""
+
+    track_first: bool = True
+    """Start each frame's joint solve from the body tracked alone on the frame (``BodyFitter.track``,
+    its own LM from the constant-velocity prediction), not from the prediction itself. Measured
+    2026-12-20 on the 640x480 wave (the joint solve from the prediction): where the warp field
+    loses the fast waving hand, E_bind drags the body's hand along with its nodes (the robust body
+    rows no longer see the hand's points), and it does not come back (58 cm mean of per-frame
+    maxima over 150 frames); started from the tracked body, the body's own fit re-acquires the
+    limb every frame."""
 
     def validate(self) -> "JointMotionOptions":
         """Raise ValueError on an out-of-range option; return self."""
@@ -197,10 +211,14 @@ class BodyCoupling:
         self.warp.extra_active[None] = 0
         self.attached = False
 
-    def set_start(self, x0, keypoints=None, use_mask=None) -> None:
-        """The start y = x0 (U,) and the keypoints of the next solve; its ``begin`` collects the
-        person points of the warp solver's (preprocessed) frame."""
-        self._pending = (np.asarray(x0, np.float64).reshape(-1).copy(), keypoints, use_mask)
+    def set_start(self, x0, keypoints=None, use_mask=None, before=None) -> None:
+        """The start of the next solve; its ``begin`` collects the person points of the warp
+        solver's (preprocessed) frame. With ``track_first`` (default) x0 is the previous frame's y
+        (U,) and ``before`` the one before it: the body is first tracked alone on the frame
+        (``BodyFitter.track``: its LM from the constant-velocity prediction) and the joint solve
+        starts there; otherwise x0 itself is the start."""
+        self._pending = (np.asarray(x0, np.float64).reshape(-1).copy(), keypoints, use_mask,
+                         None if before is None else np.asarray(before, np.float64).reshape(-1).copy())
 
     def set_frame(self, frame, x0, keypoints=None, use_mask=None, rot_mean=None) -> int:
         """The frame's person points and the start y = x0 (U,) (θ, β, t); the temporal rows pull
@@ -227,6 +245,12 @@ class BodyCoupling:
         f.x_cur.from_numpy(x0)
         return n
 
+    def track_start(self, previous, keypoints=None, use_mask=None, before=None) -> np.ndarray:
+        """y (U,) of ``BodyFitter.track`` on the warp solver's frame from ``previous``."""
+        f = self.fitter
+        res = f.track(self.warp.frame, previous, keypoints=keypoints, use_mask=use_mask, before=before)
+        return np.r_[res.pose, res.betas, res.trans]
+
     def restore_fitter(self) -> None:
         """The fitter's own prior target and weights again (after the frame's solves)."""
         f = self.fitter
@@ -242,9 +266,11 @@ class BodyCoupling:
         self.last_error = None
         self.active = True
         if self._pending is not None:
-            x0, kp, use_mask = self._pending
+            x0, kp, use_mask, before = self._pending
             self._pending = None
             try:
+                if o.track_first:
+                    x0 = self.track_start(x0, kp, use_mask, before)
                 self.set_frame(self.warp.frame, x0, keypoints=kp, use_mask=use_mask)
             except ValueError as exc:
                 self.last_error = str(exc)

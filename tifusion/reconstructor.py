@@ -382,8 +382,13 @@ class Reconstructor:
             self._build_body()
         if self._coupling is not None and self._coupling.attached and self.body_params is not None:
             # the joint solve starts from the constant-velocity prediction of the body
-            self._coupling.set_start(self._fitter.predict(self._x(self.body_params), self._x_before),
-                                     keypoints=getattr(frame, "keypoints", None))
+            c = self._coupling
+            if c.options.track_first:
+                c.set_start(self._x(self.body_params), keypoints=getattr(frame, "keypoints", None),
+                            before=self._x_before)
+            else:
+                c.set_start(self._fitter.predict(self._x(self.body_params), self._x_before),
+                            keypoints=getattr(frame, "keypoints", None))
         info = self.engine.process(frame)
         if self._coupling is not None:
             self._coupling.restore_fitter()
