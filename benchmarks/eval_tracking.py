@@ -18,7 +18,10 @@ BodyFusionVicon (the mean over frames of the per-frame maximum joint error), the
 error, the worst frame's maximum (cm), the refits (over all joints, and again over the "core"
 joints: without the finger, thumb and toe ends, ``END_JOINTS``), and the fused model's surface error: the
 median distance of the final live surfels to the GT body mesh (mm; the garment and the held
-object sit off the body, so this includes their offsets).
+object sit off the body, so this includes their offsets), and "gt->model": the median distance
+from the last frame's GT surface samples (person and garment, ``gt.npz`` ``surface_points``) to
+the nearest live surfel (for "body-only": to the posed body mesh), which background surfels do
+not affect.
 """
 
 import argparse
@@ -34,6 +37,21 @@ import numpy as np
 #: the "core" metrics leave them out, as a marker set on the wrists and ankles would.
 END_JOINTS = ("FingerBase", "HandFinger1", "Thumb", "ToeBase")
 DEFAULT_MOCAP = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "cmu_scaled_131_01.bvh"
+
+
+def _visible(points, depth, intr, tol: float = 0.02):
+    """The points (M, 3) camera frame, metres, that the depth map (H, W) metres shows: projected
+    inside the image onto a measurement within ``tol`` of their depth."""
+    z = points[:, 2]
+    ok = z > 0.1
+    u = np.round(intr.fx * points[:, 0] / np.where(ok, z, 1.0) + intr.cx).astype(np.int64)
+    v = np.round(intr.fy * points[:, 1] / np.where(ok, z, 1.0) + intr.cy).astype(np.int64)
+    h, w = depth.shape
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    d = np.zeros(len(points))
+    d[ok] = depth[v[ok], u[ok]]
+    ok &= (d > 0) & (np.abs(d - z) <= tol)
+    return points[ok]
 
 
 def make_cut_sequence(out, first, second, before: int, gap: int, after: int, second_start: int):
@@ -114,6 +132,7 @@ def main(argv=None):
     from tifusion.synth.scene import SynthOptions, generate
 
     import taichi as ti
+    from scipy.spatial import cKDTree
 
     tifusion.init(arch=args.arch, debug=False)
     w, h = (int(v) for v in args.size.split("x"))
@@ -186,6 +205,14 @@ def main(argv=None):
             gt_body = body.forward(gt["betas"], gt["poses"][t_last], gt["trans"][t_last])
             sample = live[:: max(1, len(live) // 2000)]
             surf = 1e3 * point_mesh_distance(sample, gt_body.vertices.astype(np.float64), body.faces)
+            # The other direction, against what the camera saw: the GT surface samples of the last
+            # frame (person and garment) that its depth map shows (projected within 2 cm of the
+            # measured depth) to the nearest live surfel (background surfels do not count).
+            gt_pts = _visible(gt["surface_points"][t_last].astype(np.float64), seq[len(seq) - 1].depth,
+                              seq.intrinsics)
+            gt_to_model = 1e3 * cKDTree(live).query(gt_pts)[0]
+            np.savez_compressed(work / f"final_{motion}_{mode}_{w}x{h}.npz", live=live.astype(np.float32),
+                                body=body_vertices.astype(np.float32), gt_visible=gt_pts.astype(np.float32))
             core = np.array([not any(n.endswith(e) for e in END_JOINTS) for n in body.joint_names])
             ec = err[:, core]
             row = {"motion": motion, "mode": mode, "frames": int(len(idx)),
@@ -195,7 +222,8 @@ def main(argv=None):
                    "core_worst_max_cm": float(ec.max()), "core_frames_over_10cm": int((ec.max(1) > 10.0).sum()),
                    "worst_joint": str(body.joint_names[int(np.argmax(err.max(0)))]),
                    "refits": int(sum(1 for s in arr["status"][1:] if s == "reinitialised")),
-                   "surface_median_mm": float(np.median(surf)), "s_per_frame": wall / max(len(idx), 1)}
+                   "surface_median_mm": float(np.median(surf)),
+                   "gt_to_model_median_mm": float(np.median(gt_to_model)), "s_per_frame": wall / max(len(idx), 1)}
             rows.append(row)
             print(json.dumps(row), flush=True)
             if mode == "track":
@@ -203,13 +231,15 @@ def main(argv=None):
                 # body tracked alone is this run's body; its model is the posed body mesh.
                 bs = 1e3 * point_mesh_distance(body_vertices[:: max(1, len(body_vertices) // 2000)],
                                                gt_body.vertices.astype(np.float64), body.faces)
-                row = dict(row, mode="body-only", surface_median_mm=float(np.median(bs)))
+                gb = 1e3 * point_mesh_distance(gt_pts, body_vertices, body.faces)
+                row = dict(row, mode="body-only", surface_median_mm=float(np.median(bs)),
+                           gt_to_model_median_mm=float(np.median(gb)))
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     print(f"\nbody tracking — {ti.lang.impl.current_cfg().arch}, {time.strftime('%Y-%m-%d')}, "
           f"{args.frames} frames {w}x{h}")
     print(f"{'motion':8s} {'mode':13s} {'mean max cm':>11s} {'mean cm':>8s} {'worst cm':>9s} {'>10cm':>6s} "
-          f"{'refits':>6s} {'surf mm':>8s} {'s/frame':>8s}   core: {'mean max':>8s} {'mean':>6s} {'worst':>6s} "
+          f"{'refits':>6s} {'surf mm':>8s} {'gt->model mm':>12s} {'s/frame':>8s}   core: {'mean max':>8s} {'mean':>6s} {'worst':>6s} "
           f"{'>10cm':>6s}")
     for r in rows:
         if r["motion"] == "cut":
@@ -218,7 +248,7 @@ def main(argv=None):
             continue
         print(f"{r['motion']:8s} {r['mode']:13s} {r['mean_of_max_cm']:11.2f} {r['mean_cm']:8.2f} "
               f"{r['worst_max_cm']:9.2f} {r['frames_over_10cm']:6d} {r['refits']:6d} "
-              f"{r['surface_median_mm']:8.2f} {r['s_per_frame']:8.2f}         {r['core_mean_of_max_cm']:8.2f} "
+              f"{r['surface_median_mm']:8.2f} {r['gt_to_model_median_mm']:12.2f} {r['s_per_frame']:8.2f}         {r['core_mean_of_max_cm']:8.2f} "
               f"{r['core_mean_cm']:6.2f} {r['core_worst_max_cm']:6.2f} {r['core_frames_over_10cm']:6d}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(rows, indent=1))
