@@ -21,10 +21,15 @@ step with the fused surface:
    is fitted again from the starting poses and from the last good body (status
    "reinitialised").
 
+   "joint" solves θ and the root translation inside the warp field's Gauss–Newton solve
+   (``solvers.joint_motion``: E_bind between the on-body nodes, which the first frame samples on
+   the body, and their body vertices; the body fitter's rows as the body layer), each frame
+   starting from the body tracked alone.
+
 Measured on the synthetic sequences (``benchmarks/eval_tracking.py``, BENCHMARKS.md), "track"
-follows the body and "track+refine" drifts with the fused surface, so "track" is the default.
-Solving the pose jointly with the warp field (the body terms inside the Gauss–Newton solve) is
-not done yet; the API stays.
+follows the body and "track+refine" drifts with the fused surface; "joint" is better on the CMU
+walk, on par on the wave and the squat and worse on the turn, so "track" is the default
+(``pipeline.body_mode``).
 
 Per-frame records (``body_records``): frame index, status (``"reinitialised"``: the body was
 fitted from its starting poses; ``"tracked"``: refined from the previous frame; ``"skipped"``:
