@@ -14,17 +14,16 @@ step with the fused surface:
    first-frame objective, one LM stage, β held, started at a constant-velocity prediction,
    temporal rows holding unseen limbs); "refine"
    instead refines β, θ and t against the fused live on-body surfels (``solvers.body_refine``,
-   E_shape), and "track+refine" does both. The rows fusion appended are bound to the body;
-   after a reinitialisation of the surfel model every surfel is bound again.
+   E_shape), and "track+refine" does both; "joint" solves θ and the root translation inside
+   the warp field's Gauss–Newton solve (``solvers.joint_motion``: E_bind between the on-body
+   nodes, which the first frame samples on the body, and their body vertices; the body
+   fitter's rows as the body layer), each frame starting from the body tracked alone. The
+   rows fusion appended are bound to the body; after a reinitialisation of the surfel model
+   every surfel is bound again.
 3. quality monitor: after frames without a person, or when a frame's tracking objective is
    above ``refit_factor`` × the median of the last ``REFIT_WINDOW`` tracked frames', the body
    is fitted again from the starting poses and from the last good body (status
    "reinitialised").
-
-   "joint" solves θ and the root translation inside the warp field's Gauss–Newton solve
-   (``solvers.joint_motion``: E_bind between the on-body nodes, which the first frame samples on
-   the body, and their body vertices; the body fitter's rows as the body layer), each frame
-   starting from the body tracked alone.
 
 Measured on the synthetic sequences (``benchmarks/eval_tracking.py``, BENCHMARKS.md), "track"
 follows the body and "track+refine" drifts with the fused surface; "joint" is better on the CMU
