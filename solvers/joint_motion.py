@@ -220,15 +220,17 @@ class BodyCoupling:
         self._pending = (np.asarray(x0, np.float64).reshape(-1).copy(), keypoints, use_mask,
                          None if before is None else np.asarray(before, np.float64).reshape(-1).copy())
 
-    def set_frame(self, frame, x0, keypoints=None, use_mask=None, rot_mean=None) -> int:
+    def set_frame(self, frame, x0, keypoints=None, use_mask=None, rot_mean=None, prepared: bool = False) -> int:
         """The frame's person points and the start y = x0 (U,) (θ, β, t); the temporal rows pull
         towards ``rot_mean`` (K, 3) (default x0's pose). Returns the point count; raises
-        ValueError (``BodyFitter.prepare``) when the frame has too few person points."""
+        ValueError (``BodyFitter.prepare``) when the frame has too few person points.
+        ``prepared``: the fitter already holds this frame's points and keypoints (a ``track`` on
+        it just ran), so they are not collected again."""
         f = self.fitter
         x0 = np.asarray(x0, np.float64).reshape(-1)
         if x0.shape != (self.U,) or not np.all(np.isfinite(x0)):
             raise ValueError(f"BodyCoupling.set_frame: x0 must be {self.U} finite values (θ, β, t)")
-        n = f.prepare(frame, use_mask=use_mask, keypoints=keypoints)
+        n = f.num_points if prepared else f.prepare(frame, use_mask=use_mask, keypoints=keypoints)
         K = f.K
         mean = (x0[: 3 * K].reshape(K, 3) if rot_mean is None else np.asarray(rot_mean, np.float64)).copy()
         mean[0] = 0.0
@@ -270,8 +272,8 @@ class BodyCoupling:
             self._pending = None
             try:
                 if o.track_first:
-                    x0 = self.track_start(x0, kp, use_mask, before)
-                self.set_frame(self.warp.frame, x0, keypoints=kp, use_mask=use_mask)
+                    x0 = self.track_start(x0, kp, use_mask, before)     # collects the frame's points
+                self.set_frame(self.warp.frame, x0, keypoints=kp, use_mask=use_mask, prepared=o.track_first)
             except ValueError as exc:
                 self.last_error = str(exc)
                 self.active = False
