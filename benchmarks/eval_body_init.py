@@ -74,6 +74,12 @@ def main(argv=None):
     ap.add_argument("--size", default="320x240", help="frame size WxH (default 320x240)")
     ap.add_argument("--out", default=None, help="write the markdown table here")
     ap.add_argument("--cases", type=int, default=len(CASES), help="run the first N cases only")
+    ap.add_argument("--only", default=None,
+                    help="semicolon-separated case names to run (a quick look; the table then covers those)")
+    ap.add_argument("--keypoints-only", action="store_true",
+                    help="fit with keypoints only (the no-keypoint columns repeat them)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a BodyFitOptions field (e.g. keypoint_sigma_px=12), repeatable")
     args = ap.parse_args(argv)
     w, h = (int(v) for v in args.size.lower().split("x"))
 
@@ -87,18 +93,30 @@ def main(argv=None):
     model = SMPLModel.builtin()
     pre = PreprocessOptions(border_px=max(2, w // 64), bilateral_radius=2 if w <= 320 else 5,
                             foreground_far=4.5)
-    opts = BodyFitOptions()
+    over = {}
+    for item in args.set:
+        key, _, val = item.partition("=")
+        kind = type(getattr(BodyFitOptions(), key))
+        over[key] = (val.lower() in ("1", "true", "yes")) if kind is bool else kind(val)
+    opts = BodyFitOptions(**over)
     fitter = BodyFitter(model, h, w, opts)
     main_joints = np.unique(fitter.kp_joint_np[fitter.kp_joint_np >= 0])
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for case in CASES[: args.cases]:
+        cases = CASES[: args.cases]
+        if args.only:
+            names = [n.strip() for n in args.only.split(";")]
+            cases = [c for c in CASES if c[0] in names]
+        for case in cases:
             seq, fr, joints = make_frame(Path(tmp), model, case, w, h)
             f = Frame(h, w, seq.intrinsics)
             f.upload(fr.depth, mask_np=fr.mask)
             preprocess(f, pre)
             row = [case[0]]
-            for kp in (None, fr.keypoints):
+            for n_fit, kp in enumerate((fr.keypoints, fr.keypoints) if args.keypoints_only else (None, fr.keypoints)):
+                if args.keypoints_only and n_fit:
+                    row += row[1:]
+                    break
                 t0 = time.perf_counter()
                 res = fitter.fit(f, keypoints=kp)
                 dt = time.perf_counter() - t0

@@ -35,7 +35,8 @@ Objective, E(x) = Σ_rows c_r ρ(r_r) with x = (θ (3K), β (B), t (3)), U = 3K 
   c = ``w_data_to_body`` / P.
 * body → data, one row per body sample vertex (a ~``body_sample_spacing`` voxel subsample of the
   template, V rows): a vertex facing the camera (nᵀv < 0) is projected into the depth map; when
-  the pixel is a person pixel with a normal m and vertex q, r = mᵀ(v − q); otherwise the row
+  the pixel is a person pixel with a normal m and vertex q, r = mᵀ(v − q), unless v lies more
+  than ``occlusion_margin`` deeper than q (occluded: the row costs nothing); otherwise the row
   costs the saturated c σ² (a visible vertex with no data under it is as bad as an outlier, so
   leaving the data is never free). c = ``w_body_to_data`` / V.
 * keypoints (2 rows per BODY_25 point with confidence ≥ ``keypoint_min_confidence``): the mapped
@@ -145,6 +146,9 @@ class BodyFitOptions:
     """Geman–McClure scale of the keypoint rows, pixels."""
     keypoint_min_confidence: float = 0.05
     """Keypoints below this confidence are not used."""
+    keypoint_hypothesis: bool = True
+    """With keypoints, one more hypothesis (run first): the body aimed at the keypoints lifted
+    into 3-D by the depth under them (``BodyFitter.keypoint_hypothesis``)."""
     w_joint_limit: float = 1e-2
     """Weight of the joint-limit rows, m² per rad² of excess."""
     w_small_rotation: float = 2e-6
@@ -161,6 +165,11 @@ class BodyFitOptions:
     """Voxel size of the body → data vertex subsample, metres."""
     min_points: int = 50
     """Fewer person points than this is an error (no person in the frame)."""
+    occlusion_margin: float = 0.05
+    """Metres: a body sample deeper than the surface seen at its pixel by more than this is
+    occluded (by another body part, the held object) and its body → data row costs nothing, so
+    a hidden limb is not drawn onto the surface in front of it; 0 turns the test off (every
+    camera-facing sample over a person pixel is matched)."""
     pelvis_behind: float = 0.08
     """Hypotheses put the pelvis this far behind the points' centroid along the ray, metres."""
     track_iterations: int = 8
@@ -200,7 +209,7 @@ class BodyFitOptions:
             raise ValueError(f"BodyFitOptions.track_prediction must be in [0, 1.5], not {self.track_prediction!r}")
         for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_keypoints_fine", "w_joint_limit",
                      "w_small_rotation", "w_shape", "keypoint_min_confidence", "pelvis_behind",
-                     "w_track_temporal"):
+                     "w_track_temporal", "occlusion_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"BodyFitOptions.{name} must be finite and >= 0, not {v!r}")
@@ -213,6 +222,12 @@ class BodyFitOptions:
 
 #: The hypothesis key of a warm start (``fit(start=...)``, ``track``).
 PREVIOUS = ("previous", 0.0)
+#: The hypothesis key of the keypoints lifted into 3-D (``BodyFitter.keypoint_hypothesis``).
+KEYPOINTS = ("keypoints", 0.0)
+#: BODY_25 index → metres a lifted keypoint's joint lies behind the surface seen over it (about
+#: the limb's or the trunk's half-thickness); points not named take 0.04.
+KEYPOINT_DEPTH_BEHIND = {1: 0.05, 2: 0.05, 5: 0.05, 3: 0.035, 6: 0.035, 4: 0.025, 7: 0.025,
+                         8: 0.08, 9: 0.07, 12: 0.07, 10: 0.05, 13: 0.05, 11: 0.04, 14: 0.04}
 
 
 @dataclasses.dataclass
@@ -419,8 +434,8 @@ class BodyFitter:
         #: (U + 2,) f64: x_cur, E, accepted steps — the one read per stage.
         self.packed = ti.field(ti.f64, shape=U + 2)
         # runtime scalars of the row kernel
-        #: 0-D vec4 f32: (σ data, σ keypoints, keypoint scale s, keypoints on).
-        self.scales = ti.Vector.field(4, ti.f32, shape=())
+        #: 0-D vec5 f32: (σ data, σ keypoints, keypoint scale s, keypoints on, occlusion margin m).
+        self.scales = ti.Vector.field(5, ti.f32, shape=())
         self._rigid = False
         self._w_kp = self.options.w_keypoints
 
@@ -494,32 +509,46 @@ class BodyFitter:
         Bones are aimed in order (parents first): a named bone's world rotation is the least
         swing that takes its inherited rest direction onto the target; the rest follow their
         parent (a foot below an aimed shin is levelled back to its rest orientation)."""
+        spec = POSES[name]
+        dirs = {}
+        for side, sx in (("left", 1.0), ("right", -1.0)):
+            m = np.array([sx, 1.0, 1.0])
+            for key in ("arms", "legs"):
+                if spec.get(key) is not None:
+                    dirs[side, key] = tuple(np.asarray(d, np.float64) * m for d in spec[key])
+        return self.aimed_pose(dirs, spec.get("lean", 0.0))
+
+    def aimed_pose(self, dirs: dict, lean_deg: float = 0.0) -> np.ndarray:
+        """(K, 3) local axis-angle (root zero) aiming the limbs of ``dirs`` (see ``pose_template``).
+
+        ``dirs``: {(side, limb): (d1, d2)} with side "left" / "right" and limb "arms" (upper arm,
+        forearm) or "legs" (thigh, shin), each d a direction (3,) in the body's frame (+x its
+        left, +y up, +z its front), not necessarily unit; a limb not named keeps its rest
+        orientation. ``lean_deg``: forward trunk bend shared over the spine joints."""
         k = self.K
         pose = np.zeros((k, 3))
         roles = self._roles()
         if roles is None:
             return pose
-        spec = POSES[name]
         rest = self.model.forward(np.zeros(self.B)).joints_rest.astype(np.float64)
         parents = np.asarray(self.model.parents)
         targets, level = {}, set()
-        for side, sx in (("left", 1.0), ("right", -1.0)):
-            m = np.array([sx, 1.0, 1.0])
+        for side in ("left", "right"):
             chains = [("arms", f"{side}_upper_arm", f"{side}_forearm", f"{side}_hand"),
                       ("legs", f"{side}_upper_leg", f"{side}_lower_leg", f"{side}_foot")]
             for key, a, b, c in chains:
-                if spec.get(key) is None or not all(roles.has(r) for r in (a, b, c)):
+                if dirs.get((side, key)) is None or not all(roles.has(r) for r in (a, b, c)):
                     continue
-                d1, d2 = (np.asarray(d, np.float64) * m for d in spec[key])
+                d1, d2 = (np.asarray(d, np.float64) for d in dirs[side, key])
                 targets[roles.joint(a)] = (roles.joint(b), d1 / np.linalg.norm(d1))
                 targets[roles.joint(b)] = (roles.joint(c), d2 / np.linalg.norm(d2))
                 if key == "legs":
                     level.add(roles.joint(c))
         lean = {}
-        if spec.get("lean") and roles.has("spine"):
+        if lean_deg and roles.has("spine"):
             chain = roles.chain("spine")
             for j in chain:
-                lean[j] = math.radians(spec["lean"]) / len(chain)
+                lean[j] = math.radians(lean_deg) / len(chain)
         world = np.zeros((k, 3, 3))
         hinge = {targets[j][0]: j for j in targets if targets[j][0] in targets}
         frames = self.prior["frames"]
@@ -563,6 +592,133 @@ class BodyFitter:
                 pose[j] = Rotation.from_matrix(L).as_rotvec()
         pose[np.asarray(self.prior["locked"], bool)] = 0.0
         return pose
+
+    def keypoint_hypothesis(self, keypoints):
+        """x (U,) aimed at the BODY_25 ``keypoints`` (25, 3) lifted into 3-D, or None.
+
+        Call after ``prepare`` (it reads the frame's vertex map and the person pixels once). A
+        point with confidence ≥ ``keypoint_min_confidence`` is lifted along its pixel's ray to the
+        median depth of the person pixels in a window around it plus ``KEYPOINT_DEPTH_BEHIND`` (the
+        joint lies behind the surface seen). The shoulders and hips (the chains' first joints)
+        keep their lifted depths; each elbow, wrist, knee and ankle is put on its own ray at the
+        built-in bone length (β = 0) from its parent, the nearer or farther of the two solutions
+        whichever is closer to its lifted depth (a point over an occluding limb or under no
+        person pixel keeps the bone length; one beyond reach takes the ray's point nearest the
+        parent). The root turns so that its left axis runs along the shoulders' and hips'
+        right → left and its up axis from the mid-hip (else the ankles' or the knees' midpoint)
+        to the neck (else the camera's up); the limbs aim at the lifted
+        points in the root's frame (``aimed_pose``; a limb whose points are missing keeps
+        ``RELAXED_POSE`` for an arm, the rest pose for a leg); the pelvis sits at the lifted mid-hip,
+        else midway between the lifted hips, else the rest trunk length below the lifted neck
+        along the up axis, else ``pelvis_behind`` behind the points' centroid. None when the keypoints give no
+        left-right axis (no shoulder or hip pair and no side alone) or the frame has no camera."""
+        roles = self._roles()
+        host_k = getattr(self._frame, "host_intrinsics", None)
+        if roles is None or host_k is None or keypoints is None:
+            return None
+        kp = np.asarray(keypoints, np.float64).reshape(25, 3)
+        fx, fy, cx, cy = (float(v) for v in host_k)
+        H, W = self.height, self.width
+        person = self.person.to_numpy() != 0
+        z = self._frame.vertex.to_numpy()[..., 2].astype(np.float64)
+        ok = person & np.isfinite(z) & (z > 0)
+        rad = max(2, int(round(W / 160)))
+        seen = kp[:, 2] >= self.options.keypoint_min_confidence
+
+        def ray(b):
+            return np.array([(kp[b, 0] - cx) / fx, (kp[b, 1] - cy) / fy, 1.0])
+
+        def depth(b):
+            u, v = int(round(kp[b, 0])), int(round(kp[b, 1]))
+            i0, i1, j0, j1 = max(v - rad, 0), min(v + rad + 1, H), max(u - rad, 0), min(u + rad + 1, W)
+            if i0 >= i1 or j0 >= j1:
+                return None
+            zz = z[i0:i1, j0:j1][ok[i0:i1, j0:j1]]
+            return float(np.median(zz)) + KEYPOINT_DEPTH_BEHIND.get(b, 0.04) if zz.size else None
+
+        lifted = {}
+        for b in range(25):
+            if seen[b]:
+                d = depth(b)
+                if d is not None:
+                    lifted[b] = ray(b) * d
+        rest = self.model.forward(np.zeros(self.B)).joints_rest.astype(np.float64)
+
+        def bone(parent_pos, b, length):
+            r = ray(b)
+            a, bb, c = r @ r, -2.0 * r @ parent_pos, parent_pos @ parent_pos - length * length
+            disc = bb * bb - 4.0 * a * c
+            if disc < 0:
+                return r * (r @ parent_pos) / a
+            roots = ((-bb - math.sqrt(disc)) / (2 * a), (-bb + math.sqrt(disc)) / (2 * a))
+            if b in lifted:
+                s = min(roots, key=lambda t: abs(t - lifted[b][2]))
+            else:
+                s = min(roots, key=lambda t: abs(t - parent_pos[2]))
+            return r * s
+
+        # the root's axes in the camera frame
+        left = np.zeros(3)
+        for lb, rb in ((5, 2), (12, 9)):
+            if lb in lifted and rb in lifted:
+                d = lifted[lb] - lifted[rb]
+                left += d / max(np.linalg.norm(d), 1e-9)
+        if not left.any():
+            n_left = int(seen[[5, 6, 7, 12, 13, 14]].sum())
+            n_right = int(seen[[2, 3, 4, 9, 10, 11]].sum())
+            if n_left == n_right:
+                return None
+            view = self.centroid / max(np.linalg.norm(self.centroid), 1e-9)
+            left = -view if n_left > n_right else view       # the side seen faces the camera
+        up = np.array([0.0, -1.0, 0.0])
+        for lower in ((8,), (11, 14), (10, 13)):         # mid-hip, else the ankles, else the knees
+            if 1 in lifted and all(b in lifted for b in lower):
+                d = lifted[1] - np.mean([lifted[b] for b in lower], axis=0)
+                if np.linalg.norm(d) > 0.1:
+                    up = d / np.linalg.norm(d)
+                    break
+        left = left - (left @ up) * up
+        if np.linalg.norm(left) < 1e-6:
+            return None
+        left /= np.linalg.norm(left)
+        R = np.stack([left, up, np.cross(left, up)], axis=1)    # body → camera (columns x, y, z)
+        relaxed = POSES[RELAXED_POSE]["arms"]
+        dirs = {}
+        for side, sx, (s, e, w), (h, k_, a_) in (("left", 1.0, (5, 6, 7), (12, 13, 14)),
+                                                   ("right", -1.0, (2, 3, 4), (9, 10, 11))):
+            for key, (p0, p1, p2), chain in (("arms", (s, e, w), (f"{side}_upper_arm", f"{side}_forearm", f"{side}_hand")),
+                                            ("legs", (h, k_, a_), (f"{side}_upper_leg", f"{side}_lower_leg", f"{side}_foot"))):
+                if not all(roles.has(c) for c in chain):
+                    continue
+                j0, j1, j2 = (roles.joint(c) for c in chain)
+                if p0 in lifted and seen[p1]:
+                    q1 = bone(lifted[p0], p1, np.linalg.norm(rest[j1] - rest[j0]))
+                    d1 = R.T @ (q1 - lifted[p0])
+                    d2 = d1
+                    if seen[p2]:
+                        q2 = bone(q1, p2, np.linalg.norm(rest[j2] - rest[j1]))
+                        d2 = R.T @ (q2 - q1)
+                    if np.linalg.norm(d1) > 1e-6 and np.linalg.norm(d2) > 1e-6:
+                        dirs[side, key] = (d1, d2)
+                        continue
+                if key == "arms":
+                    m = np.array([sx, 1.0, 1.0])
+                    dirs[side, key] = tuple(np.asarray(d, np.float64) * m for d in relaxed)
+        pose = self.aimed_pose(dirs)
+        pose[0] = Rotation.from_matrix(R).as_rotvec()
+        if 8 in lifted:
+            pelvis = lifted[8]
+        elif 9 in lifted and 12 in lifted:
+            pelvis = 0.5 * (lifted[9] + lifted[12])
+        elif 1 in lifted and roles.has("neck"):
+            pelvis = lifted[1] - up * np.linalg.norm(rest[roles.index["neck"][0]] - rest[0])
+        else:
+            view = self.centroid / max(np.linalg.norm(self.centroid), 1e-9)
+            pelvis = self.centroid + self.options.pelvis_behind * view
+        x = np.zeros(self.U)
+        x[: 3 * self.K] = pose.reshape(-1)
+        x[3 * self.K + self.B:] = pelvis - rest[0]
+        return x
 
     def hypothesis_params(self, name: str, heading_deg: float) -> np.ndarray:
         """Initial x (U,) of one hypothesis (see the module docstring)."""
@@ -633,7 +789,8 @@ class BodyFitter:
     def _set_scales(self, sigma):
         o = self.options
         self.scales[None] = [sigma, o.keypoint_sigma_px * self._kp_scale, self._kp_scale,
-                             1.0 if self.has_keypoints else 0.0]
+                             1.0 if self.has_keypoints else 0.0,
+                             o.occlusion_margin if o.occlusion_margin > 0 else 1e9]
 
     def _eval(self, x_field, with_jac: bool, target: int):
         pose_from_vector(self.body, x_field, jacobian=with_jac and not self._rigid)    # one launch
@@ -682,8 +839,16 @@ class BodyFitter:
             if start.shape != (self.U,) or not np.all(np.isfinite(start)):
                 raise ValueError(f"BodyFitter.fit: start must be {self.U} finite values (θ, β, t)")
             hyps = [PREVIOUS] + hyps
+        x_kp = self.keypoint_hypothesis(keypoints) if keypoints is not None and o.keypoint_hypothesis else None
+        if x_kp is not None:
+            hyps = [KEYPOINTS] + hyps
         for hyp in hyps:
-            x0 = start.copy() if hyp == PREVIOUS else self.hypothesis_params(*hyp)
+            if hyp == PREVIOUS:
+                x0 = start.copy()
+            elif hyp == KEYPOINTS:
+                x0 = x_kp
+            else:
+                x0 = self.hypothesis_params(*hyp)
             if o.rigid_iterations:
                 x0, _, _ = self.run_stage(x0, o.rigid_iterations, s_rigid, rigid=True)
             x, e, _ = self.run_stage(x0, o.coarse_iterations, s_coarse or [o.sigma_mid])
@@ -875,13 +1040,16 @@ class BodyFitter:
                     if 0 <= pi < self.height and 0 <= pj < self.width:
                         if self.person[pi, pj] != 0 and frame.valid[pi, pj] == PIXEL_SURFEL:
                             q = frame.vertex[pi, pj]
-                            nrm = frame.normal[pi, pj]
-                            pos = v
-                            res = nrm.dot(v - q)
-                            ee, ww = self._func_gm(res, sigma)
-                            e = c_b2d * ee
-                            w = c_b2d * ww
-                            kind = 1
+                            if v[2] > q[2] + sc[4]:
+                                e = 0.0           # behind the surface seen: occluded, free
+                            else:
+                                nrm = frame.normal[pi, pj]
+                                pos = v
+                                res = nrm.dot(v - q)
+                                ee, ww = self._func_gm(res, sigma)
+                                e = c_b2d * ee
+                                w = c_b2d * ww
+                                kind = 1
             elif r < base_lim:
                 k = (r - base_kp) // 2
                 axis = (r - base_kp) % 2

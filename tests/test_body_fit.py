@@ -203,6 +203,56 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
         assert np.abs(J[:, ci] - fd).max() <= TOL_JAC * max(1.0, np.abs(fd).max()), c
 
 
+def test_body_to_data_rows_classify_the_samples(scenes, fitter, model):
+    """Every body → data row against a numpy classification of its sample (float64 forward pass
+    of the twin): back-facing → no row; camera-facing over a person pixel → point-to-plane on it,
+    unless deeper than the surface there by more than ``occlusion_margin`` (occluded: costs
+    nothing); camera-facing elsewhere → the saturated c σ²."""
+    from tifusion.fields.frame import PIXEL_SURFEL
+
+    seq, fr, _ = scenes["turned"]
+    f = _frame(seq, fr, with_mask=True)
+    fitter.prepare(f, use_mask=True)
+    K, B = model.num_joints, model.num_betas
+    x = fitter.hypothesis_params("forward", 30.0)       # arms reaching, turned off the true heading
+    fitter.x_cur.from_numpy(x)
+    sigma = 0.04
+    fitter.evaluate_current(sigma)
+    rows = fitter.rows_numpy()
+    Pc, V = rows["P_cap"], rows["V"]
+    o = np_lbs(model.data, x[3 * K: 3 * K + B], x[: 3 * K], x[3 * K + B:])
+    vb = o["vertices"][fitter.sample_index]
+    nb = o["normals"][fitter.sample_index]
+    intr = f.intrinsics.to_numpy().astype(np.float64)
+    fr_np = f.to_numpy()
+    person = fitter.person.to_numpy() != 0
+    u = np.rint(intr[0] * vb[:, 0] / vb[:, 2] + intr[2]).astype(int)
+    v = np.rint(intr[1] * vb[:, 1] / vb[:, 2] + intr[3]).astype(int)
+    facing = (np.einsum("nc,nc->n", nb, vb) < 0) & (vb[:, 2] > 0.05)
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    ui, vi = np.clip(u, 0, W - 1), np.clip(v, 0, H - 1)
+    data = inside & person[vi, ui] & (fr_np["valid"][vi, ui] == PIXEL_SURFEL)
+    q = fr_np["vertex"][vi, ui].astype(np.float64)
+    occluded = facing & data & (vb[:, 2] > q[:, 2] + fitter.options.occlusion_margin)
+    matched = facing & data & ~occluded
+    empty = facing & ~data
+    # samples within float32 rounding of a class boundary are left out
+    near = np.abs(np.einsum("nc,nc->n", nb, vb)) < 1e-4
+    near |= np.abs(vb[:, 2] - q[:, 2] - fitter.options.occlusion_margin) < 1e-4
+    e, w_, r_ = (rows[k][Pc: Pc + V] for k in ("row_e", "wgt", "res"))
+    c = fitter.options.w_body_to_data / V
+    for cls in (matched, occluded, empty):
+        assert (cls & ~near).sum() >= 5, (matched.sum(), occluded.sum(), empty.sum())
+    assert np.all(e[~facing & ~near] == 0) and np.all(w_[~facing & ~near] == 0)
+    assert np.all(e[occluded & ~near] == 0) and np.all(w_[occluded & ~near] == 0)
+    assert np.allclose(e[empty & ~near], c * sigma ** 2, rtol=1e-5) and np.all(w_[empty & ~near] == 0)
+    mm = matched & ~near
+    m = fr_np["normal"][vi, ui].astype(np.float64)
+    r64 = np.einsum("nc,nc->n", m[mm], vb[mm] - q[mm])
+    assert np.abs(r_[mm] - r64).max() <= TOL_RES
+    assert np.all(w_[mm] > 0)
+
+
 def test_rigid_columns_match_the_full_jacobian(scenes, fitter, model):
     """The rigid stage forms the root-rotation and translation columns in the row kernel (no LBS
     Jacobian pass): they must equal the full pass's columns at the same x, every row kind."""
@@ -305,6 +355,38 @@ def test_fit_with_keypoints(scenes, fitter, model):
     res = fitter.fit(f, keypoints=fr.keypoints)
     err = _joint_error(model, res, joints)
     assert err <= JOINT_ERR_KP, err
+
+
+KP_LIFT_ERR = 0.10      # metres: the lifted hypothesis' main joints (mean) from the GT before any LM step
+KP_LIFT_AXIS_DEG = 20.0  # degrees: its root's up and left axes from the GT root's
+
+
+@pytest.mark.parametrize("name,idx", [("rest", 0), ("arms_up", 2), ("turned", 1)])
+def test_keypoint_hypothesis_starts_near_the_body(scenes, fitter, model, name, idx):
+    """The keypoints lifted into 3-D by the depth under them give a start (before any LM step)
+    whose main joints (float64 forward pass of the twin) are near the ground truth and whose root
+    is turned like the true one; with no usable keypoint there is no such hypothesis."""
+    from scipy.spatial.transform import Rotation
+
+    seq, fr, joints = scenes[name]
+    f = _frame(seq, fr, with_mask=True)
+    fitter.prepare(f, keypoints=fr.keypoints)
+    x = fitter.keypoint_hypothesis(fr.keypoints)
+    assert x is not None and x.shape == (fitter.U,) and np.all(np.isfinite(x))
+    K, B = fitter.K, fitter.B
+    J = np_lbs(model.data, x[3 * K: 3 * K + B], x[: 3 * K], x[3 * K + B:])["joints"]
+    main = np.unique(fitter.kp_joint_np[fitter.kp_joint_np >= 0])
+    err = np.linalg.norm(J[main] - joints[main], axis=1).mean()
+    assert err <= KP_LIFT_ERR, (name, err)
+    gt_pose = seq.gt()["poses"][idx]
+    R_est = Rotation.from_rotvec(x[:3]).as_matrix()
+    R_gt = Rotation.from_rotvec(gt_pose[:3]).as_matrix()
+    for axis in (0, 1):                         # the body's left and up axes in the camera frame
+        ang = np.degrees(np.arccos(np.clip(R_est[:, axis] @ R_gt[:, axis], -1.0, 1.0)))
+        assert ang <= KP_LIFT_AXIS_DEG, (name, axis, ang)
+    blind = np.array(fr.keypoints, np.float64)
+    blind[:, 2] = 0.0
+    assert fitter.keypoint_hypothesis(blind) is None
 
 
 # ---------------------------------------------------------------------------- frame-to-frame tracking
