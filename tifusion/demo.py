@@ -80,7 +80,12 @@ def run_demo(out="out/demo", options: DemoOptions | None = None, *, arch: str = 
     t_seq = time.perf_counter()
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    summary = reconstruct(seq_dir, run_dir, Config(), arch=chosen, save_every=o.save_every, progress=progress,
+    cfg = Config()
+    if o.width < 320:
+        # the default border crop is sized for 640x480 / 320x240 frames; below 320 pixels across it
+        # would leave too little of the person (scaled down, the same share of the image as at 320)
+        cfg.set("preprocess.border_px", max(2, round(cfg.preprocess.border_px * o.width / 320)))
+    summary = reconstruct(seq_dir, run_dir, cfg, arch=chosen, save_every=o.save_every, progress=progress,
                           model=body)
     t_run = time.perf_counter()
     renders = None
