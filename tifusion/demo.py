@@ -73,19 +73,14 @@ def run_demo(out="out/demo", options: DemoOptions | None = None, *, arch: str = 
     chosen = init(arch)
     seq_dir, run_dir = out / "sequence", out / "run"
     body = SMPLModel.builtin()          # one body for the sequence and the evaluation (one runtime)
-    scale = o.width / 640.0
-    generate(seq_dir, SynthOptions(frames=o.frames, width=o.width, height=o.height, fx=525.0 * scale,
-                                   fy=525.0 * scale, motion=o.motion, seed=o.seed),
+    # SynthOptions scales its 640x480 focal length (525 px) to the frame size itself
+    generate(seq_dir, SynthOptions(frames=o.frames, width=o.width, height=o.height, motion=o.motion,
+                                   seed=o.seed),
              model=body, overwrite=True, progress=progress)
     t_seq = time.perf_counter()
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    cfg = Config()
-    if o.width < 320:
-        # the default border crop is sized for 640x480 / 320x240 frames; below 320 pixels across it
-        # would leave too little of the person (scaled down, the same share of the image as at 320)
-        cfg.set("preprocess.border_px", max(2, round(cfg.preprocess.border_px * o.width / 320)))
-    summary = reconstruct(seq_dir, run_dir, cfg, arch=chosen, save_every=o.save_every, progress=progress,
+    summary = reconstruct(seq_dir, run_dir, Config(), arch=chosen, save_every=o.save_every, progress=progress,
                           model=body)
     t_run = time.perf_counter()
     renders = None
