@@ -140,15 +140,14 @@ def main(argv=None):
     work = pathlib.Path(args.work or tempfile.mkdtemp(prefix="tifusion_track_"))
     rows = []
     for motion in args.motions.split(","):
-        opts = dict(frames=args.frames, width=w, height=h, fx=525.0 * w / 640, fy=525.0 * h / 480)
+        opts = dict(frames=args.frames, width=w, height=h)   # SynthOptions scales its 525 px to the size
         if motion == "cut":
             # 30 frames of the wave, 10 empty frames, then the arms sequence from its arms-up phase
             parts = {}
             for name, m in (("wave", "wave"), ("arms", "arms")):
                 pp = work / f"cut_part_{name}_{w}x{h}"
                 if not (pp / "gt.npz").is_file():
-                    generate(pp, SynthOptions(frames=90, width=w, height=h, fx=525.0 * w / 640,
-                                              fy=525.0 * h / 480, motion=m), model=body, progress=False)
+                    generate(pp, SynthOptions(frames=90, width=w, height=h, motion=m), model=body, progress=False)
                 parts[name] = pp
             path = make_cut_sequence(work / f"cut_{w}x{h}", parts["wave"], parts["arms"], before=30, gap=10,
                                      after=30, second_start=60)
