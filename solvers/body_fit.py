@@ -328,6 +328,9 @@ class BodyFitter:
         self.segmenter = PersonSegmenter(self.height, self.width, segmentation)
 
         rest = model.forward(np.zeros(b))
+        #: (K, 3) f64 rest joints (β = 0), model frame, metres: the hypotheses' bone directions
+        #: and lengths (read once here, not per hypothesis).
+        self._rest_joints = rest.joints_rest.astype(np.float64)
         prior = pose_prior_arrays(model.joint_names, rest.joints_rest, model.parents)
         self.prior = prior
         self.sample_index = _voxel_subsample(rest.vertices.astype(np.float64), self.options.body_sample_spacing)
@@ -530,7 +533,7 @@ class BodyFitter:
         roles = self._roles()
         if roles is None:
             return pose
-        rest = self.model.forward(np.zeros(self.B)).joints_rest.astype(np.float64)
+        rest = self._rest_joints
         parents = np.asarray(self.model.parents)
         targets, level = {}, set()
         for side in ("left", "right"):
@@ -642,7 +645,7 @@ class BodyFitter:
                 d = depth(b)
                 if d is not None:
                     lifted[b] = ray(b) * d
-        rest = self.model.forward(np.zeros(self.B)).joints_rest.astype(np.float64)
+        rest = self._rest_joints
 
         def bone(parent_pos, b, length):
             r = ray(b)
@@ -725,7 +728,7 @@ class BodyFitter:
         k, b = self.K, self.B
         x = np.zeros(self.U)
         pose = self.pose_template(name)
-        rest = self.model.forward(np.zeros(b)).joints_rest.astype(np.float64)
+        rest = self._rest_joints
         R_cm = np.diag([1.0, -1.0, -1.0])
         yaw = Rotation.from_euler("y", heading_deg, degrees=True).as_matrix()
         pose[0] = Rotation.from_matrix(R_cm @ yaw).as_rotvec()

@@ -27,7 +27,7 @@ step with the fused surface:
 
 Measured on the synthetic sequences (``benchmarks/eval_tracking.py``, BENCHMARKS.md), "track"
 follows the body and "track+refine" drifts with the fused surface; "joint" is better on the CMU
-walk, on par on the wave and the squat and worse on the turn, so "track" is the default
+walk and the squat and a little worse on the wave and the turn, so "track" is the default
 (``pipeline.body_mode``).
 
 Per-frame records (``body_records``): frame index, status (``"reinitialised"``: the body was
@@ -385,7 +385,8 @@ class Reconstructor:
                 e._build(e.intrinsics)
             self._build_body()
         if self._coupling is not None and self._coupling.attached and self.body_params is not None:
-            # the joint solve starts from the constant-velocity prediction of the body
+            # the joint solve starts from the body tracked alone on the frame (track_first), else
+            # from the constant-velocity prediction of the body
             c = self._coupling
             if c.options.track_first:
                 c.set_start(self._x(self.body_params), keypoints=getattr(frame, "keypoints", None),
