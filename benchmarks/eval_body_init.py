@@ -96,6 +96,8 @@ def main(argv=None):
     over = {}
     for item in args.set:
         key, _, val = item.partition("=")
+        if not hasattr(BodyFitOptions(), key) or not val:
+            ap.error(f"--set {item!r}: expected FIELD=VALUE with a BodyFitOptions field")
         kind = type(getattr(BodyFitOptions(), key))
         over[key] = (val.lower() in ("1", "true", "yes")) if kind is bool else kind(val)
     opts = BodyFitOptions(**over)
