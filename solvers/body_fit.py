@@ -55,16 +55,16 @@ Normals and associations are held fixed within a step (the usual point-to-plane 
 the Jacobians of v and X come from the LBS pass's analytic Jacobians (``solvers.lbs``). IRLS:
 the rows carry weights c ω(r), ω = (σ²/(r² + σ²))² (ψ'(r)/2r of Geman–McClure).
 
-Device side, per LM iteration (no host read): set the parameters, LBS forward + Jacobian, KNN
-build + query, one row kernel (residuals, weights, dense Jacobian rows (U, R) f32 and the energy,
-summed per lane then over lanes), the normal equations (one thread per upper-triangle entry of
-JᵀWJ and per entry of JᵀWr, each summing the live rows — the frame's points, then every row
-after the point block — in float64: per-thread sums, no atomics), the
-damped solve (A + λ diag(A)) δ = −g in ONE device thread (dense Cholesky in float64: U ≈ 106 for
-the built-in body, ~2·10⁵ flops, cheaper than a launch's worth of host round trips and keeps the
-loop free of reads; on a GPU the single thread costs a few ms at most, noted in the report), then
-the trial point's energy (forward + KNN + rows without Jacobian), and one serial accept/reject
-task (λ ÷ 3 on success, × 4 on failure). The host reads the state once per hypothesis stage.
+Device side, per LM iteration (no host read): set the parameters, LBS forward + Jacobian, each
+point's nearest body vertex (on a GPU an exhaustive scan, ``solvers.knn.NearestPoint``; on the CPU
+``BodyKNN``'s grid build + query — the same vertices), one row kernel (residuals, weights, dense
+Jacobian rows (U, R) f32 and the energy, summed per lane then over lanes), the normal equations
+(one thread per upper-triangle entry of JᵀWJ and per entry of JᵀWr, each summing the live rows —
+the frame's points, then every row after the point block — in float64: per-thread sums, no
+atomics), the damped solve (A + λ diag(A)) δ = −g by a dense float64 Cholesky (U = 106 for the
+built-in body: one CUDA thread block on a GPU, one thread on the CPU; ``solvers.dense_cholesky``),
+then the trial point's energy (forward + nearest vertices + rows without Jacobian), and one serial
+accept/reject task (λ ÷ 3 on success, × 4 on failure). The host reads the state once per hypothesis stage.
 """
 
 import dataclasses
@@ -80,7 +80,7 @@ from .body_prior import pose_prior_arrays
 from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
                              ti_lane_partial_sums, ti_masked_cholesky_solve)
 from .geometry import ti_so3_left_jacobian
-from .knn import BodyKNN, KNNOutputs, KNNOptions
+from .knn import BodyKNN, KNNOutputs, KNNOptions, NearestPoint
 from .lbs import pose_from_vector
 from .person_segmentation import PersonSegmenter, SegmentationOptions
 
@@ -317,7 +317,8 @@ class BodyFitter:
 
     def __init__(self, model, height: int, width: int, options: BodyFitOptions | None = None,
                  segmentation: SegmentationOptions | None = None, keypoint_map=None,
-                 block_solve: bool | None = None, lane_sums: bool | None = None):
+                 block_solve: bool | None = None, lane_sums: bool | None = None,
+                 exhaustive_nearest: bool | None = None):
         self.model = model
         self.body = model.fields
         self.options = (options or BodyFitOptions()).validate()
@@ -400,6 +401,10 @@ class BodyFitter:
 
         self.knn = BodyKNN(point_capacity=model.num_vertices, options=KNNOptions())
         self.knn_out = KNNOutputs(self.P_cap)
+        #: the data → body rows' nearest vertex by an exhaustive scan (``NearestPoint``, no grid
+        #: to build: the GPU's default) or by ``BodyKNN``'s grid (the CPU's); the same vertices.
+        self.exhaustive_nearest = block_solve_available() if exhaustive_nearest is None else bool(exhaustive_nearest)
+        self.nearest = NearestPoint(self.P_cap, model.num_vertices)
 
         # ---- LM state and scratch ------------------------------------------------------------
         #: (U,) f64: current and trial unknowns (θ radians, β, translation metres); (U,) i32 free.
@@ -797,8 +802,12 @@ class BodyFitter:
 
     def _eval(self, x_field, with_jac: bool, target: int):
         pose_from_vector(self.body, x_field, jacobian=with_jac and not self._rigid)    # one launch
-        self.knn.build(self.body.vertices, self.model.num_vertices)
-        self.knn.query(self.points, self.num_points, *self.knn_out.fields())
+        if self.exhaustive_nearest:
+            self.nearest.query(self.body.vertices, self.model.num_vertices, self.points, self.num_points,
+                               self.knn_out.indices)
+        else:
+            self.knn.build(self.body.vertices, self.model.num_vertices)
+            self.knn.query(self.points, self.num_points, *self.knn_out.fields())
         self._rows(with_jac, target)
 
     def _rows(self, with_jac, target):

@@ -19,6 +19,11 @@ from taichi.lang import impl as _ti_impl
 #: threads of the block that runs ``ti_block_masked_cholesky_solve``.
 SOLVE_BLOCK = 128
 
+#: the most unknowns ``ti_block_masked_cholesky_solve`` factors in shared memory: the packed
+#: lower triangle plus two vectors, U(U+1)/2 + 2U float64 values, stay under the 48 KiB of static
+#: shared memory a CUDA block may have (U = 106, the built-in body's fit, takes 46.9 KiB).
+SHARED_MAX_UNKNOWNS = 107
+
 
 def block_solve_available() -> bool:
     """True where ``ti_block_masked_cholesky_solve`` compiles (the CUDA backend)."""
@@ -172,8 +177,113 @@ def ti_block_masked_cholesky_solve(t, BD: ti.template(), A: ti.template(), g: ti
     ``ti.loop_config(block_dim=BD)`` (one block): all threads reach the same barriers. ``flag`` is
     a 0-D i32 field (the pivots' verdict, shared by the block). Same fields, same system, same
     result and return value as the serial version (to float64 rounding: the order of the
-    subtractions differs).
+    subtractions differs); ``L``'s lower triangle holds the factor when the return value is 1.
+
+    Up to ``SHARED_MAX_UNKNOWNS`` unknowns the factor and the step live in the block's shared
+    memory (the packed lower triangle, float64) and only the result goes to ``L`` and ``delta``;
+    larger systems work in ``L`` itself (global memory: each of the ~4U barrier steps waits on a
+    global round trip, about 10× slower at U = 106).
     """
+    ok = 0
+    if ti.static(U <= SHARED_MAX_UNKNOWNS):
+        ok = _block_solve_shared(t, BD, A, g, active, L, delta, U, lam, floor, eps)
+        if t == 0:
+            flag[None] = ok
+    else:
+        ok = _block_solve_global(t, BD, A, g, active, L, delta, U, lam, floor, eps, flag)
+    return ok
+
+
+@ti.func
+def _tri(i, c):
+    """Index of (i, c), c ≤ i, in a row-major packed lower triangle."""
+    return i * (i + 1) // 2 + c
+
+
+@ti.func
+def _block_solve_shared(t, BD: ti.template(), A: ti.template(), g: ti.template(), active: ti.template(),
+                        L: ti.template(), delta: ti.template(), U: ti.template(), lam, floor, eps):
+    """The shared-memory path of ``ti_block_masked_cholesky_solve``: S holds the packed lower
+    triangle (U(U+1)/2), then the right-hand side / step (U); Y the forward solve's y (U). Every
+    thread reads each pivot itself, so the pivots' verdict needs no shared flag."""
+    NT = ti.static(U * (U + 1) // 2)
+    S = ti.simt.block.SharedArray((NT + U,), ti.f64)
+    Y = ti.simt.block.SharedArray((U,), ti.f64)
+    for i in range(U):
+        c = t
+        while c <= i:
+            S[_tri(i, c)] = _func_damped_entry(A, active, i, c, lam, floor, eps)
+            c += BD
+    i1 = t
+    while i1 < U:
+        r = -g[i1]
+        if active[i1] == 0:
+            r = 0.0
+        S[NT + i1] = r
+        i1 += BD
+    _block_sync()
+    ok = 1
+    for j in range(U):
+        s = S[_tri(j, j)]
+        if s <= 1e-30 or s != s:
+            ok = 0
+        if ok == 1:
+            d = ti.sqrt(s)
+            i = j + 1 + t
+            while i < U:
+                S[_tri(i, j)] = S[_tri(i, j)] / d
+                i += BD
+        _block_sync()
+        if ok == 1:
+            if t == 0:
+                S[_tri(j, j)] = ti.sqrt(s)
+            for i in range(j + 1, U):
+                lij = S[_tri(i, j)]
+                c = j + 1 + t
+                while c <= i:
+                    S[_tri(i, c)] = S[_tri(i, c)] - lij * S[_tri(c, j)]
+                    c += BD
+        _block_sync()
+    if ok == 1:
+        for i in range(U):          # the factor out (its lower triangle), for callers that use it
+            c = t
+            while c <= i:
+                L[i, c] = S[_tri(i, c)]
+                c += BD
+        for k in range(U):          # forward: L y = −g (column by column, y into Y)
+            yk = S[NT + k] / S[_tri(k, k)]
+            if t == 0:
+                Y[k] = yk
+            i = k + 1 + t
+            while i < U:
+                S[NT + i] = S[NT + i] - S[_tri(i, k)] * yk
+                i += BD
+            _block_sync()
+        for kk in range(U):         # backward: Lᵀ δ = y (δ into S's right-hand side)
+            k = U - 1 - kk
+            xk = Y[k] / S[_tri(k, k)]
+            if t == 0:
+                S[NT + k] = xk
+            i = t
+            while i < k:
+                Y[i] = Y[i] - S[_tri(k, i)] * xk
+                i += BD
+            _block_sync()
+    i2 = t
+    while i2 < U:
+        v = ti.cast(0.0, ti.f64)
+        if ok == 1:
+            v = S[NT + i2]
+        delta[i2] = v
+        i2 += BD
+    return ok
+
+
+@ti.func
+def _block_solve_global(t, BD: ti.template(), A: ti.template(), g: ti.template(), active: ti.template(),
+                        L: ti.template(), delta: ti.template(), U: ti.template(), lam, floor, eps,
+                        flag: ti.template()):
+    """The global-memory path of ``ti_block_masked_cholesky_solve`` (any U)."""
     i0 = t
     while i0 < U * U:
         a = i0 // U

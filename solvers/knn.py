@@ -561,3 +561,93 @@ def knn_numpy(points, queries, k: int = K_NEIGHBOURS, on_body_threshold: float =
     knn.build(ws["points"], n, cell_size)
     knn.query(ws["queries"], m, *ws["out"].fields())
     return ws["out"].to_numpy(m)
+
+
+# ---------------------------------------------------------------------------- exhaustive nearest
+
+#: Points one thread of ``NearestPoint`` scans: the point set is split into chunks of this many,
+#: one thread per (query, chunk).
+NEAREST_CHUNK = 128
+
+# The key of "no point yet": the largest int64 (every real key, with its non-negative float32
+# squared distance in the high word, is smaller).
+_KEY_NONE = (1 << 63) - 1
+
+
+@ti.data_oriented
+class NearestPoint:
+    """The exact nearest point of a small point set (the body's vertices, ≤ a few 10⁴) to each of
+    up to ``query_capacity`` queries, by an exhaustive scan — no grid to build.
+
+    One thread per (query, chunk of ``NEAREST_CHUNK`` points) finds the best of its chunk, and the
+    chunks meet in a 64-bit atomic min of the key (float32 bits of the squared distance) << 32 |
+    index: exact up to float32 rounding of the squared distances, ties to the smaller index (as
+    ``BodyKNN``), and the same result whatever the order the threads run in. One launch, two
+    device tasks, no host read. On a GPU, for a few thousand queries against ~10⁴ points, the scan
+    (~10⁵ threads of 128 points) costs far less than ``BodyKNN``'s grid build plus query; on the
+    CPU's few threads the grid is the faster one::
+
+        nearest = NearestPoint(query_capacity=4000, point_capacity=13380)
+        nearest.query(body.vertices, 13380, points, n_points, knn_out.indices)
+
+    Writes ``indices[i][0]`` (the nearest point's index, or -1 when there are no points) and sets
+    the row's slots 1..3 to -1, for rows 0..m-1; other rows are not written.
+    """
+
+    def __init__(self, query_capacity: int, point_capacity: int):
+        if _ti_impl.get_runtime().prog is None:
+            raise RuntimeError("tifusion.init(arch=...) must be called before building fields")
+        if query_capacity < 1 or point_capacity < 1:
+            raise ValueError(f"NearestPoint: capacities must be >= 1, not {query_capacity}, {point_capacity}")
+        self.query_capacity = int(query_capacity)
+        self.point_capacity = int(point_capacity)
+        self.chunks = -(-self.point_capacity // NEAREST_CHUNK)
+        #: (query_capacity,) i64: the running key of each query; _KEY_NONE between calls.
+        self.key = ti.field(ti.i64, shape=self.query_capacity)
+        self.key.from_numpy(np.full(self.query_capacity, _KEY_NONE, np.int64))
+
+    def query(self, points: ti.Field, n: int, queries: ti.Field, m: int, indices: ti.Field) -> None:
+        """Nearest of ``points[0:n]`` (vec3 f32, metres) to each of ``queries[0:m]`` (vec3 f32,
+        metres) into ``indices[0:m]`` (vec4 i32 rows: the index in slot 0, -1 in slots 1..3)."""
+        n, m = int(n), int(m)
+        if not 0 <= n <= min(self.point_capacity, points.shape[0]):
+            raise ValueError(f"NearestPoint.query: n = {n} points, more than the capacity "
+                             f"{self.point_capacity} or the field's {points.shape[0]}")
+        if not 0 <= m <= min(self.query_capacity, queries.shape[0], indices.shape[0]):
+            raise ValueError(f"NearestPoint.query: m = {m} queries, more than the capacity "
+                             f"{self.query_capacity} or a field's length")
+        if m == 0:
+            return
+        self._kernel_query(points, n, queries, m, indices)
+
+    @ti.kernel
+    def _kernel_query(self, points: ti.template(), n: ti.i32, queries: ti.template(), m: ti.i32,
+                      indices: ti.template()):
+        Q = ti.static(self.query_capacity)
+        # (query, chunk) threads, the queries of one chunk adjacent: a warp reads the same point.
+        for t in range(Q * self.chunks):
+            c = t // Q
+            i = t - c * Q
+            first = c * NEAREST_CHUNK
+            if i < m and first < n:
+                q = queries[i]
+                best_d2 = ti.math.inf
+                best_j = -1
+                last = ti.min(first + NEAREST_CHUNK, n)
+                for j in range(first, last):          # ascending: a tie keeps the smaller index
+                    d2 = (points[j] - q).norm_sqr()
+                    if d2 < best_d2:
+                        best_d2 = d2
+                        best_j = j
+                if best_j >= 0:
+                    key = (ti.cast(ti.bit_cast(best_d2, ti.i32), ti.i64) << 32) | ti.cast(best_j, ti.i64)
+                    ti.atomic_min(self.key[i], key)
+        # decode, and leave every key at _KEY_NONE for the next call
+        for i in range(Q):
+            if i < m:
+                key = self.key[i]
+                idx = -1
+                if key != ti.i64(_KEY_NONE):
+                    idx = ti.cast(key & ti.i64(0xFFFFFFFF), ti.i32)
+                indices[i] = ti.Vector([idx, -1, -1, -1])
+                self.key[i] = ti.i64(_KEY_NONE)

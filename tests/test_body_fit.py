@@ -253,6 +253,32 @@ def test_body_to_data_rows_classify_the_samples(scenes, fitter, model):
     assert np.all(w_[mm] > 0)
 
 
+def test_exhaustive_nearest_gives_the_grid_rows(scenes, fitter, model):
+    """The data → body rows with each point's nearest vertex from the exhaustive scan (the GPU's
+    path) and from the grid (the CPU's): the same vertices, so the same rows and energy."""
+    seq, fr, _ = scenes["arms_up"]
+    f = _frame(seq, fr, with_mask=True)
+    fitter.prepare(f, use_mask=True)
+    fitter.x_cur.from_numpy(fitter.hypothesis_params("a", 20.0))
+    was = fitter.exhaustive_nearest
+    out = {}
+    try:
+        for flag in (False, True):
+            fitter.exhaustive_nearest = flag
+            fitter.evaluate_current(0.04)
+            out[flag] = (fitter.rows_numpy(), float(fitter.e_cur[None]))
+    finally:
+        fitter.exhaustive_nearest = was
+    (grid, e_grid), (scan, e_scan) = out[False], out[True]
+    n = fitter.num_points
+    assert n > 200
+    same = grid["knn"][:n] == scan["knn"][:n]
+    assert same.mean() > 0.99            # the rest: float32 ties between two vertices
+    np.testing.assert_allclose(scan["res"][:n][same], grid["res"][:n][same], rtol=0, atol=1e-7)
+    np.testing.assert_array_equal(scan["row_e"][n:], grid["row_e"][n:])
+    assert abs(e_scan - e_grid) <= 1e-4 * abs(e_grid)
+
+
 def test_rigid_columns_match_the_full_jacobian(scenes, fitter, model):
     """The rigid stage forms the root-rotation and translation columns in the row kernel (no LBS
     Jacobian pass): they must equal the full pass's columns at the same x, every row kind."""

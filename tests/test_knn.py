@@ -13,8 +13,8 @@ from scipy.spatial import cKDTree
 
 from conftest import TOL_F32
 from tifusion.fields.hashgrid import PointHashGrid, default_cell_size
-from tifusion.solvers.knn import (K_NEIGHBOURS, WEIGHT_EPS_M2, BodyKNN, KNNOptions, KNNOutputs,
-                                  knn_numpy)
+from tifusion.solvers.knn import (K_NEIGHBOURS, NEAREST_CHUNK, WEIGHT_EPS_M2, BodyKNN, KNNOptions,
+                                  KNNOutputs, NearestPoint, knn_numpy)
 
 # Distances: float32 kernel against float64 on the same float32 inputs, metres. The relative
 # part covers the float32 rounding of |p - q| for the far queries (a few metres).
@@ -407,3 +407,73 @@ def test_options_and_arguments_validated(rig):
         rig["knn"].build(rig["points"], POINT_CAP + 1)
     with pytest.raises(ValueError):
         PointHashGrid(10, cells_per_axis=100, block_size=8)
+
+
+# ---------------------------------------------------------------------------- exhaustive nearest
+
+NEAREST_Q = 3000
+
+
+@pytest.fixture(scope="module")
+def nearest(rig):
+    """One NearestPoint over the module's point field (queries: the first NEAREST_Q rows)."""
+    return NearestPoint(NEAREST_Q, POINT_CAP)
+
+
+def run_nearest(rig, nearest, p, q):
+    _write(rig["points"], p)
+    _write(rig["queries"], q)
+    nearest.query(rig["points"], len(p), rig["queries"], len(q), rig["out"].indices)
+    return rig["out"].indices.to_numpy()[: len(q)]
+
+
+@pytest.mark.parametrize("case", ["body_like", "chunk_edges", "few_points"])
+def test_nearest_point_matches_kdtree(rig, nearest, case, rng_seed):
+    """The exhaustive scan's nearest index against cKDTree (float64) wherever the nearest is
+    apart from the second by TIE_M, and its distance within float32 rounding everywhere;
+    slots 1..3 are -1."""
+    rng = np.random.default_rng(rng_seed)
+    if case == "body_like":       # a surface of several chunks, queries near and far from it
+        p = torus_points(60, 40, rng=rng)
+        q = np.concatenate([sphere_shell_queries(2000, rng, 0.6, -0.3, 0.3),
+                            rng.uniform(-3.0, 3.0, (NEAREST_Q - 2000, 3)).astype(np.float32)])
+    elif case == "chunk_edges":   # a point count one past a chunk boundary, fewer queries
+        p = rng.uniform(-1.0, 1.0, (2 * NEAREST_CHUNK + 1, 3)).astype(np.float32)
+        q = rng.uniform(-1.2, 1.2, (777, 3)).astype(np.float32)
+    else:
+        p = rng.uniform(-1.0, 1.0, (3, 3)).astype(np.float32)
+        q = rng.uniform(-1.0, 1.0, (50, 3)).astype(np.float32)
+    idx = run_nearest(rig, nearest, p, q)
+    assert np.all(idx[:, 1:] == -1)
+    assert np.all((idx[:, 0] >= 0) & (idx[:, 0] < len(p)))
+    tree = cKDTree(p.astype(np.float64))
+    d_ref, i_ref = tree.query(q.astype(np.float64), k=2)
+    d_own = np.linalg.norm(p.astype(np.float64)[idx[:, 0]] - q.astype(np.float64), axis=1)
+    assert np.all(d_own - d_ref[:, 0] <= TOL_DIST_M + TOL_DIST_REL * d_ref[:, 0])
+    distinct = d_ref[:, 1] - d_ref[:, 0] > TIE_M
+    assert distinct.mean() > 0.9
+    np.testing.assert_array_equal(idx[distinct, 0], i_ref[distinct, 0])
+
+
+def test_nearest_point_ties_and_repeated_calls(rig, nearest):
+    """Duplicated points: the smaller index wins; a second call with fewer queries leaves the rows
+    after them alone, and the call after that (more queries again) is exact — the keys are reset."""
+    base = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
+    p = np.concatenate([base, base, base])          # each point three times, ranks 0-2, 3-5, 6-8
+    q = np.array([[0.1, 0.0, 0.0], [0.9, 0.1, 0.0], [0.0, 0.8, 0.1], [5.0, 5.0, 5.0]], np.float32)
+    idx = run_nearest(rig, nearest, p, q)
+    np.testing.assert_array_equal(idx[:, 0], [0, 1, 2, 1])
+    rig["out"].indices.from_numpy(np.full((QUERY_CAP, 4), 7, np.int32))
+    _write(rig["queries"], q[::-1].copy())
+    nearest.query(rig["points"], len(p), rig["queries"], 2, rig["out"].indices)
+    got = rig["out"].indices.to_numpy()
+    np.testing.assert_array_equal(got[:2, 0], [1, 2])
+    assert np.all(got[2:6] == 7)
+    idx = run_nearest(rig, nearest, p, q)
+    np.testing.assert_array_equal(idx[:, 0], [0, 1, 2, 1])
+    with pytest.raises(ValueError):
+        nearest.query(rig["points"], POINT_CAP + 1, rig["queries"], 1, rig["out"].indices)
+    with pytest.raises(ValueError):
+        nearest.query(rig["points"], 3, rig["queries"], NEAREST_Q + 1, rig["out"].indices)
+    nearest.query(rig["points"], 0, rig["queries"], 3, rig["out"].indices)     # no points: -1
+    assert np.all(rig["out"].indices.to_numpy()[:3] == -1)
