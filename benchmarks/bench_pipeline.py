@@ -56,6 +56,9 @@ def main(argv=None):
                     help="Taichi's kernel profiler on: after the run, print the kernels by total device time "
                          "over the frames after the warm-up (the profiler syncs each kernel: the frame times "
                          "of such a run are not the figure to report)")
+    ap.add_argument("--body-nearest", default="auto", choices=["auto", "scan", "grid"],
+                    help="the body fit's nearest vertices after the first frame: the exhaustive scan, the grid, "
+                         "or the arch's default (the scan on CUDA) — to time one against the other in one run")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -118,6 +121,8 @@ def main(argv=None):
             print(f"frame {i}: {wall:.1f} ms (body {info.get('body', 0.0):.1f}), {info.get('body_status')}", flush=True)
         if i == 0:
             first = wall
+            if args.body_nearest != "auto" and rec._fitter is not None:
+                rec._fitter.exhaustive_nearest = args.body_nearest == "scan"
         if i >= args.warmup and "skipped" not in info:
             (plain if unsynced else synced).append(info)
             launches.append(counter.launches)
@@ -139,7 +144,8 @@ def main(argv=None):
         status[r["status"]] = status.get(r["status"], 0) + 1
     last = (synced or plain)[-1]
     print(f"\ntifusion full system, {device}, arch {arch}, {args.size}, {args.frames} frames "
-          f"({len(synced)} synced + {len(plain)} unsynced after {args.warmup} warm-up), body {args.body_mode}")
+          f"({len(synced)} synced + {len(plain)} unsynced after {args.warmup} warm-up), body {args.body_mode}"
+          f"{'' if args.body_nearest == 'auto' else ', body nearest vertices by ' + args.body_nearest}")
     print(f"| stage | median ms |\n|---|---:|")
     for s, v in med.items():
         print(f"| {s if s != 'total' else 'engine total (synced stages)'} | {v:.2f} |")
@@ -156,7 +162,7 @@ def main(argv=None):
         ti.profiler.print_kernel_profiler_info("count")
     if args.json:
         out = {"device": device, "arch": arch, "size": args.size, "frames": args.frames, "motion": args.motion,
-               "body_mode": args.body_mode, "median_ms": med, "frame_ms_unsynced": frame_ms,
+               "body_mode": args.body_mode, "body_nearest": args.body_nearest, "median_ms": med, "frame_ms_unsynced": frame_ms,
                "launches_per_frame": statistics.median(launches), "reads_per_frame": statistics.median(reads),
                "first_frame_s": first / 1e3, "peak_gpu_mib": peak or None, "status_counts": status,
                "surfels": last.get("surfels"), "nodes": last.get("nodes"),
