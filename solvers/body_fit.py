@@ -802,6 +802,8 @@ class BodyFitter:
 
     def _eval(self, x_field, with_jac: bool, target: int):
         pose_from_vector(self.body, x_field, jacobian=with_jac and not self._rigid)    # one launch
+        if self.exhaustive_nearest and not self.nearest.works():
+            self.exhaustive_nearest = False
         if self.exhaustive_nearest:
             self.nearest.query(self.body.vertices, self.model.num_vertices, self.points, self.num_points,
                                self.knn_out.indices)

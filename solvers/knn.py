@@ -606,6 +606,40 @@ class NearestPoint:
         self.key = ti.field(ti.i64, shape=self.query_capacity)
         self.key.from_numpy(np.full(self.query_capacity, _KEY_NONE, np.int64))
 
+    def works(self) -> bool:
+        """Run the scan once on seeded points and queries (its own fields, this object's kernel
+        instantiated on them) against numpy; True when every nearest index agrees (the points
+        are far apart: no ties). Callers that default to the scan (the body fit on a GPU) check
+        it once and fall back to the grid with a logged warning otherwise, so a device or
+        compiler without 64-bit atomics costs speed, not correctness. Cached per object."""
+        import logging
+
+        if getattr(self, "_works", None) is not None:
+            return self._works
+        why = ""
+        try:
+            rng = np.random.default_rng(7)
+            n, m = min(self.point_capacity, 3 * NEAREST_CHUNK + 5), min(self.query_capacity, 257)
+            p = (np.arange(n)[:, None] * np.array([0.01, 0.0, 0.0]) + rng.uniform(0, 0.002, (n, 3))).astype(np.float32)
+            q = (p[rng.integers(0, n, m)] + rng.uniform(-0.003, 0.003, (m, 3))).astype(np.float32)
+            pf = ti.Vector.field(3, ti.f32, shape=n)
+            qf = ti.Vector.field(3, ti.f32, shape=m)
+            out = ti.Vector.field(K_NEIGHBOURS, ti.i32, shape=m)
+            pf.from_numpy(p)
+            qf.from_numpy(q)
+            self._kernel_query(pf, n, qf, m, out)
+            got = out.to_numpy()
+            d2 = ((q[:, None, :].astype(np.float64) - p[None, :, :]) ** 2).sum(axis=2)
+            ok = bool(np.array_equal(got[:, 0], d2.argmin(axis=1)) and np.all(got[:, 1:] == -1))
+            why = "" if ok else "its indices differ from numpy's"
+        except Exception as exc:          # a compile or launch failure
+            ok, why = False, f"{type(exc).__name__}: {exc}"
+        if not ok:
+            logging.getLogger("tifusion").warning("the exhaustive nearest-point scan failed its check (%s): "
+                                                  "the grid is used instead", why)
+        self._works = ok
+        return ok
+
     def query(self, points: ti.Field, n: int, queries: ti.Field, m: int, indices: ti.Field) -> None:
         """Nearest of ``points[0:n]`` (vec3 f32, metres) to each of ``queries[0:m]`` (vec3 f32,
         metres) into ``indices[0:m]`` (vec4 i32 rows: the index in slot 0, -1 in slots 1..3)."""

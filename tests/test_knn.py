@@ -455,6 +455,12 @@ def test_nearest_point_matches_kdtree(rig, nearest, case, rng_seed):
     np.testing.assert_array_equal(idx[distinct, 0], i_ref[distinct, 0])
 
 
+def test_nearest_point_self_check(nearest):
+    """The runtime check the body fit runs before it uses the scan passes here (and is cached)."""
+    assert nearest.works() is True
+    assert nearest.works() is True
+
+
 def test_nearest_point_ties_and_repeated_calls(rig, nearest):
     """Duplicated points: the smaller index wins; a second call with fewer queries leaves the rows
     after them alone, and the call after that (more queries again) is exact — the keys are reset."""
