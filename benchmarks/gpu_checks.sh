@@ -30,7 +30,10 @@ import tifusion; tifusion.init('cpu')
 from tifusion.synth.scene import SynthOptions, generate
 generate('$SEQ', SynthOptions(frames=40, width=640, height=480, motion='wave'), progress=False)"
 
-step "full system (the body tracked), the defaults (PCG unrolled: its compile takes ~100 s)"
+# PCG_UNROLL=1 bash benchmarks/gpu_checks.sh: PCG one iteration per launch in the benchmarks (the
+# unrolled kernel's ~100 s compile saved; GN + PCG is then ~2x slower), else the defaults.
+[ -n "${PCG_UNROLL:-}" ] && export TIFUSION_PCG_UNROLL=$PCG_UNROLL
+step "full system (the body tracked), PCG unroll ${TIFUSION_PCG_UNROLL:-default (unrolled: its compile takes ~100 s)}"
 timeout $(lim 240) python3 benchmarks/bench_pipeline.py --arch cuda \
   --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline.json" > "$OUT/bench_pipeline.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
@@ -40,15 +43,15 @@ timeout $(lim 90) python3 benchmarks/bench_pipeline.py --arch cuda --body-neares
   --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_grid.json" > "$OUT/bench_pipeline_grid.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline_grid.txt" | tail -14
 
+step "kernel profile of the full system (the profiler compiles its own kernels; PCG one iteration per launch)"
+TIFUSION_PCG_UNROLL=1 timeout $(lim 170) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 10 --warmup 4 --kernel-profile > "$OUT/kernel_profile.txt" 2>&1
+grep -E "^\[" "$OUT/kernel_profile.txt" | head -40
+
 step "full system with Taichi's memory pool at 0.35 GB (peak process memory)"
 timeout $(lim 70) python3 benchmarks/bench_pipeline.py --arch cuda \
   --seq "$SEQ" --frames 16 --device-memory-gb 0.35 --json "$OUT/bench_pipeline_mem035.json" > "$OUT/bench_pipeline_mem035.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline_mem035.txt" | tail -4
-
-step "kernel profile of the full system (the profiler compiles its own kernels; PCG one iteration per launch)"
-TIFUSION_PCG_UNROLL=1 timeout $(lim 200) python3 benchmarks/bench_pipeline.py --arch cuda \
-  --seq "$SEQ" --frames 12 --warmup 4 --kernel-profile > "$OUT/kernel_profile.txt" 2>&1
-grep -E "^\[" "$OUT/kernel_profile.txt" | head -40
 
 step "body fit tests on CUDA"
 timeout $(lim 240) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
