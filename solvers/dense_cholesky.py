@@ -20,9 +20,9 @@ from taichi.lang import impl as _ti_impl
 SOLVE_BLOCK = 128
 
 #: the most unknowns ``ti_block_masked_cholesky_solve`` factors in shared memory: the packed
-#: lower triangle plus two vectors, U(U+1)/2 + 2U float64 values, stay under the 48 KiB of static
-#: shared memory a CUDA block may have (U = 106, the built-in body's fit, takes 46.9 KiB).
-SHARED_MAX_UNKNOWNS = 107
+#: bordered triangle plus the step, (U+1)(U+2)/2 + U float64 values, stay under the 48 KiB of
+#: static shared memory a CUDA block may have (U = 106, the built-in body's fit, takes 46.0 KiB).
+SHARED_MAX_UNKNOWNS = 108
 
 
 def block_solve_available() -> bool:
@@ -201,82 +201,126 @@ def _tri(i, c):
 
 
 @ti.func
-def _block_solve_shared(t, BD: ti.template(), A: ti.template(), g: ti.template(), active: ti.template(),
-                        L: ti.template(), delta: ti.template(), U: ti.template(), lam, floor, eps):
-    """The shared-memory path of ``ti_block_masked_cholesky_solve``: S holds the packed lower
-    triangle (U(U+1)/2), then the right-hand side / step (U); Y the forward solve's y (U). Every
-    thread reads each pivot itself, so the pivots' verdict needs no shared flag."""
-    NT = ti.static(U * (U + 1) // 2)
-    S = ti.simt.block.SharedArray((NT + U,), ti.f64)
-    Y = ti.simt.block.SharedArray((U,), ti.f64)
-    for i in range(U):
-        c = t
-        while c <= i:
-            S[_tri(i, c)] = _func_damped_entry(A, active, i, c, lam, floor, eps)
-            c += BD
-    i1 = t
-    while i1 < U:
-        r = -g[i1]
-        if active[i1] == 0:
-            r = 0.0
-        S[NT + i1] = r
-        i1 += BD
-    _block_sync()
+def _tri_row(q):
+    """The row r of packed index q (r(r+1)/2 ≤ q < (r+1)(r+2)/2): a float32 root, corrected."""
+    r = ti.cast((ti.sqrt(8.0 * ti.cast(q, ti.f32) + 1.0) - 1.0) * 0.5, ti.i32)
+    if (r + 1) * (r + 2) // 2 <= q:
+        r += 1
+    if r * (r + 1) // 2 > q:
+        r -= 1
+    return r
+
+
+@ti.func
+def _sync(BD: ti.template()):
+    if ti.static(BD > 1):
+        _block_sync()
+
+
+def packed_solve_sizes(U: int) -> tuple:
+    """(entries of S, entries of X) of ``ti_packed_cholesky_solve`` at U unknowns."""
+    return (U + 1) * (U + 2) // 2, U
+
+
+@ti.func
+def ti_packed_cholesky_solve(t, BD: ti.template(), S: ti.template(), X: ti.template(), A: ti.template(),
+                             g: ti.template(), active: ti.template(), L: ti.template(),
+                             delta: ti.template(), U: ti.template(), lam, floor, eps):
+    """``ti_masked_cholesky_solve`` by BD threads with one barrier per column step, in the packed
+    scratch ``S`` ((U+1)(U+2)/2 f64: the lower triangle of the system bordered by the right-hand
+    side as row U) and ``X`` (U f64). ``ti_block_masked_cholesky_solve`` runs it in the block's
+    shared memory; with BD = 1 it runs in one thread on any backend (on scratch fields), which
+    is how the CPU tests check its index arithmetic.
+
+    Right-looking, one barrier a column: step j reads the pivot s_j (final after step j − 1),
+    subtracts S_ij S_cj / s_j from every trailing entry (j < c ≤ i ≤ U, the corner (U, U)
+    excepted; threads over the flattened trailing triangle) and, in the same phase, scales
+    column j − 1 (which step j does not read) by 1/√s_{j−1}. The bordered row ends as
+    y = L⁻¹(−g); the backward solve Lᵀδ = y is U more barrier steps. Returns 1, or 0 when a
+    pivot is not positive (or NaN): δ is then 0 and ``L`` is not written; else ``L``'s lower
+    triangle holds the factor.
+    """
+    M = ti.static(U + 1)
+    NT = ti.static((U + 1) * (U + 2) // 2)
+    p0 = t
+    while p0 < NT:
+        i = _tri_row(p0)
+        c = p0 - i * (i + 1) // 2
+        v = ti.cast(0.0, ti.f64)
+        if i < U:
+            v = _func_damped_entry(A, active, i, c, lam, floor, eps)
+        elif c < U and active[c] != 0:
+            v = -g[c]
+        S[p0] = v
+        p0 += BD
+    _sync(BD)
     ok = 1
+    s_prev = ti.cast(1.0, ti.f64)
     for j in range(U):
         s = S[_tri(j, j)]
         if s <= 1e-30 or s != s:
             ok = 0
         if ok == 1:
-            d = ti.sqrt(s)
-            i = j + 1 + t
-            while i < U:
-                S[_tri(i, j)] = S[_tri(i, j)] / d
-                i += BD
-        _block_sync()
-        if ok == 1:
-            if t == 0:
-                S[_tri(j, j)] = ti.sqrt(s)
-            for i in range(j + 1, U):
-                lij = S[_tri(i, j)]
-                c = j + 1 + t
-                while c <= i:
-                    S[_tri(i, c)] = S[_tri(i, c)] - lij * S[_tri(c, j)]
-                    c += BD
-        _block_sync()
-    if ok == 1:
-        for i in range(U):          # the factor out (its lower triangle), for callers that use it
-            c = t
-            while c <= i:
-                L[i, c] = S[_tri(i, c)]
-                c += BD
-        for k in range(U):          # forward: L y = −g (column by column, y into Y)
-            yk = S[NT + k] / S[_tri(k, k)]
-            if t == 0:
-                Y[k] = yk
-            i = k + 1 + t
-            while i < U:
-                S[NT + i] = S[NT + i] - S[_tri(i, k)] * yk
-                i += BD
-            _block_sync()
-        for kk in range(U):         # backward: Lᵀ δ = y (δ into S's right-hand side)
+            inv_s = 1.0 / s
+            n = M - 1 - j                      # trailing rows j+1..U
+            total = n * (n + 1) // 2
+            q = t
+            while q < total:
+                r = _tri_row(q)
+                i = j + 1 + r
+                c = j + 1 + q - r * (r + 1) // 2
+                if c < U:
+                    S[_tri(i, c)] = S[_tri(i, c)] - S[_tri(i, j)] * S[_tri(c, j)] * inv_s
+                q += BD
+            if j >= 1:                         # column j − 1, idle in this step
+                d_prev = ti.sqrt(s_prev)
+                inv_d = 1.0 / d_prev
+                i2 = j + t
+                while i2 < M:
+                    S[_tri(i2, j - 1)] = S[_tri(i2, j - 1)] * inv_d
+                    i2 += BD
+                if t == 0:
+                    S[_tri(j - 1, j - 1)] = d_prev
+        s_prev = s
+        _sync(BD)
+    if ok == 1:                                # the last column
+        d_last = ti.sqrt(s_prev)
+        if t == 0:
+            S[_tri(U - 1, U - 1)] = d_last
+            S[_tri(U, U - 1)] = S[_tri(U, U - 1)] / d_last
+        _sync(BD)
+        for kk in range(U):                    # backward: Lᵀ δ = y, y in row U
             k = U - 1 - kk
-            xk = Y[k] / S[_tri(k, k)]
+            xk = S[_tri(U, k)] / S[_tri(k, k)]
             if t == 0:
-                S[NT + k] = xk
-            i = t
-            while i < k:
-                Y[i] = Y[i] - S[_tri(k, i)] * xk
-                i += BD
-            _block_sync()
-    i2 = t
-    while i2 < U:
+                X[k] = xk
+            i3 = t
+            while i3 < k:
+                S[_tri(U, i3)] = S[_tri(U, i3)] - S[_tri(k, i3)] * xk
+                i3 += BD
+            _sync(BD)
+        p1 = t
+        while p1 < NT - M:                     # the factor out, for callers that use it
+            i = _tri_row(p1)
+            L[i, p1 - i * (i + 1) // 2] = S[p1]
+            p1 += BD
+    i4 = t
+    while i4 < U:
         v = ti.cast(0.0, ti.f64)
         if ok == 1:
-            v = S[NT + i2]
-        delta[i2] = v
-        i2 += BD
+            v = X[i4]
+        delta[i4] = v
+        i4 += BD
     return ok
+
+
+@ti.func
+def _block_solve_shared(t, BD: ti.template(), A: ti.template(), g: ti.template(), active: ti.template(),
+                        L: ti.template(), delta: ti.template(), U: ti.template(), lam, floor, eps):
+    """``ti_packed_cholesky_solve`` in the block's shared memory."""
+    S = ti.simt.block.SharedArray(((U + 1) * (U + 2) // 2,), ti.f64)
+    X = ti.simt.block.SharedArray((U,), ti.f64)
+    return ti_packed_cholesky_solve(t, BD, S, X, A, g, active, L, delta, U, lam, floor, eps)
 
 
 @ti.func

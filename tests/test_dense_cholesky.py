@@ -9,8 +9,9 @@ import pytest
 import taichi as ti
 
 from tifusion.solvers.dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works,
-                                             np_masked_cholesky_solve,
-                                             ti_block_masked_cholesky_solve, ti_masked_cholesky_solve)
+                                             np_masked_cholesky_solve, packed_solve_sizes,
+                                             ti_block_masked_cholesky_solve, ti_masked_cholesky_solve,
+                                             ti_packed_cholesky_solve)
 
 TOL_F64 = 1e-9
 U = 24
@@ -116,3 +117,62 @@ def test_indefinite_system_is_refused(rig):
     rig.solve(0.0, 0.0, 0.0)
     assert rig.ok[None] == 0 and np.all(rig.delta.to_numpy() == 0.0)
     assert np_masked_cholesky_solve(A, np.ones(U), np.ones(U), 0.0, 0.0, 0.0)[1] == 0
+
+
+@ti.data_oriented
+class _PackedRig(_Rig):
+    """The packed one-barrier-per-column solve (the shared-memory path's code) run by ONE thread
+    on scratch fields: every phase in order, so its index arithmetic is checked on any backend."""
+
+    def __init__(self, n):
+        super().__init__(n)
+        ns, nx = packed_solve_sizes(n)
+        self.S = ti.field(ti.f64, shape=ns)
+        self.X = ti.field(ti.f64, shape=nx)
+
+    @ti.kernel
+    def solve(self, lam: ti.f64, floor: ti.f64, eps: ti.f64):
+        n = ti.static(self.n)
+        for t in range(1):
+            self.ok[None] = ti_packed_cholesky_solve(t, 1, self.S, self.X, self.A, self.g, self.active, self.L,
+                                                     self.delta, n, lam, floor, eps)
+
+
+@pytest.fixture(scope="module")
+def packed_rigs():
+    return {n: _PackedRig(n) for n in (1, 7, 106)}
+
+
+@pytest.mark.parametrize("n", [1, 7, 106])
+def test_packed_solve_matches_numpy(packed_rigs, n):
+    """Step, factor (lower triangle) and verdict of the packed solve against numpy, with held
+    unknowns and damping; an indefinite system is refused with a zero step."""
+    rig = packed_rigs[n]
+    rng = np.random.default_rng(100 + n)
+    J = rng.normal(size=(3 * n, n))
+    A = J.T @ J
+    g = rng.normal(size=n)
+    active = (rng.random(n) > 0.2).astype(np.int32)
+    if n == 1:
+        active[:] = 1
+    for lam, floor, eps in ((0.0, 0.0, 0.0), (0.3, 1e-4, 1e-12)):
+        rig.A.from_numpy(A)
+        rig.g.from_numpy(g)
+        rig.active.from_numpy(active)
+        rig.L.from_numpy(np.zeros((n, n)))
+        rig.solve(lam, floor, eps)
+        ref, ok = np_masked_cholesky_solve(A, g, active, lam, floor, eps)
+        d = rig.delta.to_numpy()
+        assert ok == 1 and rig.ok[None] == 1
+        assert np.abs(d - ref).max() <= TOL_F64 * np.abs(ref).max()
+        assert np.all(d[active == 0] == 0.0)
+        M = np.where(np.outer(active, active) != 0, A, 0.0)
+        M[np.diag_indices(n)] = np.where(active != 0, np.diag(A) + lam * (np.diag(A) + floor) + eps, 1.0)
+        Lref = np.linalg.cholesky(M)
+        np.testing.assert_allclose(np.tril(rig.L.to_numpy()), Lref, rtol=0, atol=TOL_F64 * np.abs(Lref).max())
+    bad = np.eye(n)
+    bad[n // 2, n // 2] = -1.0
+    rig.A.from_numpy(bad)
+    rig.active.from_numpy(np.ones(n, np.int32))
+    rig.solve(0.0, 0.0, 0.0)
+    assert rig.ok[None] == 0 and np.all(rig.delta.to_numpy() == 0.0)
