@@ -43,7 +43,11 @@ Objective, E(x) = Σ_rows c_r ρ(r_r) with x = (θ (3K), β (B), t (3)), U = 3K 
   joint or vertex X (``body25_mapping``: the table of ``tifusion.body.keypoints``) projected,
   r = s (π(X) − k) with s = z̄ / f (z̄ the points' mean depth), i.e. the image-plane error in
   metres at the person's distance; ρ is Geman–McClure with scale s · ``keypoint_sigma_px`` (a
-  robust kernel in pixels); c = w · confidence / 25, w the stage's keypoint weight.
+  robust kernel in pixels); c = w · confidence / 25, w the stage's keypoint weight. A third,
+  one-sided row per seen point keeps its joint from hiding behind the surface seen around its
+  pixel: r = max(0, z(X) − z_max), z_max the median person depth in a small window plus the
+  joint's ``KEYPOINT_DEPTH_BEHIND`` plus ``keypoint_depth_margin``, plain square,
+  c = ``w_keypoint_depth`` · confidence.
 * pose prior (``solvers.body_prior``): per limited joint three rows, the excess of its limit-frame
   coordinates over the table's range (0 inside), c = ``w_joint_limit``; per non-root joint three
   rows θ_j − θ̄_j (the small-rotation penalty towards the relaxed standing pose θ̄ of
@@ -185,6 +189,16 @@ class BodyFitOptions:
     """Unitless, in [0, 1.5]. ``track`` with the frame before the last: the warm start (and the
     temporal rows' target) is the last body moved on by this fraction of its last frame-to-frame
     motion (per joint, R = (R₁ R₀ᵀ)^a R₁; translation t₁ + a (t₁ − t₀)); 0 starts at the last body."""
+    w_keypoint_depth: float = 1e-3
+    """Weight of the one-sided keypoint depth rows, m⁻²: per seen BODY_25 point (confidence ≥
+    ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z the mapped joint's
+    depth and z_max the median depth of the person pixels around the keypoint plus
+    ``KEYPOINT_DEPTH_BEHIND`` plus ``keypoint_depth_margin``: a joint the detector sees is not
+    hidden behind the surface over it (without the rows, a hand placed behind the torso on its
+    keypoint's ray costs nothing, being occluded; the CMU walk's frames 66–76 went from ~40 to
+    ~3 cm with them). 0 turns the rows off."""
+    keypoint_depth_margin: float = 0.04
+    """Metres of slack of the keypoint depth rows."""
     track_shape: bool = False
     """``track`` moves β too; off: β is held within a frame (it is refined after fusion)."""
 
@@ -209,7 +223,7 @@ class BodyFitOptions:
             raise ValueError(f"BodyFitOptions.track_prediction must be in [0, 1.5], not {self.track_prediction!r}")
         for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_keypoints_fine", "w_joint_limit",
                      "w_small_rotation", "w_shape", "keypoint_min_confidence", "pelvis_behind",
-                     "w_track_temporal", "occlusion_margin"):
+                     "w_track_temporal", "occlusion_margin", "w_keypoint_depth", "keypoint_depth_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"BodyFitOptions.{name} must be finite and >= 0, not {v!r}")
@@ -337,7 +351,7 @@ class BodyFitter:
         self.sample_index = _voxel_subsample(rest.vertices.astype(np.float64), self.options.body_sample_spacing)
         self.P_cap = int(self.options.max_points)
         self.V = int(self.sample_index.size)
-        self.n_kp_rows = 50
+        self.n_kp_rows = 75        # per BODY_25 point: u, v and the one-sided depth row
         self.n_prior_rows = 3 * k + 3 * k + max(b, 1)
         self.R = self.P_cap + self.V + self.n_kp_rows + self.n_prior_rows
         U, R = self.U, self.R
@@ -398,6 +412,12 @@ class BodyFitter:
         self._lane_v = ti.Vector.field(4, ti.f64, shape=_LANES)
         #: (25,) vec3 f32 observed keypoints (u, v pixels, confidence).
         self.kp_obs = ti.Vector.field(3, ti.f32, shape=25)
+        #: (25,) f32: the deepest a seen keypoint's joint may lie (the surface seen around its
+        #: pixel plus KEYPOINT_DEPTH_BEHIND plus ``keypoint_depth_margin``), metres; 0: no bound.
+        self.kp_zmax = ti.field(ti.f32, shape=25)
+        #: (25,) f32: KEYPOINT_DEPTH_BEHIND per BODY_25 point (0.04 where not named), metres.
+        self.kp_behind = ti.field(ti.f32, shape=25)
+        self.kp_behind.from_numpy(np.array([KEYPOINT_DEPTH_BEHIND.get(b, 0.04) for b in range(25)], np.float32))
 
         self.knn = BodyKNN(point_capacity=model.num_vertices, options=KNNOptions())
         self.knn_out = KNNOutputs(self.P_cap)
@@ -477,6 +497,9 @@ class BodyFitter:
                 raise ValueError("keypoints: holds NaN or infinite values")
             kp = kp.astype(np.float32)
         self.kp_obs.from_numpy(kp)
+        self._kernel_keypoint_zmax(frame, int(keypoints is not None and o.w_keypoint_depth > 0),
+                                   max(2, int(round(self.width / 160))), float(o.keypoint_min_confidence),
+                                   float(o.keypoint_depth_margin))
         # The smallest stride (from data_stride_px up) whose points fit P_cap, searched from
         # the last frame's: up while they do not fit, down while the next smaller one may.
         s0 = int(o.data_stride_px)
@@ -817,7 +840,8 @@ class BodyFitter:
         self._kernel_rows(self.body, self._frame, self.knn_out.indices, self.num_points,
                           o.w_data_to_body / max(self.num_points, 1), o.w_body_to_data / self.V,
                           self._w_kp / 25.0, o.keypoint_min_confidence, o.w_joint_limit,
-                          self._w_rot, o.w_shape, int(with_jac), int(self._rigid), target)
+                          self._w_rot, o.w_shape, int(with_jac), int(self._rigid), target,
+                          o.w_keypoint_depth)
 
     def evaluate_current(self, sigma):
         """E(x_cur) at σ into e_cur (rows and the full Jacobian at x_cur left in the scratch)."""
@@ -949,6 +973,49 @@ class BodyFitter:
             self.person[i, j] = frame.foreground[i, j]
 
     @ti.kernel
+    def _kernel_keypoint_zmax(self, frame: ti.template(), on: ti.i32, rad: ti.i32, min_conf: ti.f32,
+                              margin: ti.f32):
+        """``kp_zmax``: per seen keypoint, the median depth of the person pixels with a surface in
+        the (2 rad + 1)² window around it (numpy's median: the mean of the two middle values
+        for an even count, ranks by (depth, pixel)) plus its ``kp_behind`` plus ``margin``; 0
+        where unseen, off the image or without such pixels, and everywhere when ``on`` is 0."""
+        for k in range(25):
+            out = 0.0
+            obs = self.kp_obs[k]
+            if on != 0 and obs[2] >= min_conf:
+                u = ti.cast(ti.round(obs[0]), ti.i32)
+                v = ti.cast(ti.round(obs[1]), ti.i32)
+                i0, i1 = ti.max(v - rad, 0), ti.min(v + rad + 1, self.height)
+                j0, j1 = ti.max(u - rad, 0), ti.min(u + rad + 1, self.width)
+                n = 0
+                for i, j in ti.ndrange((i0, i1), (j0, j1)):
+                    if self._func_zmax_pixel(frame, i, j):
+                        n += 1
+                if n > 0:
+                    lo, hi = (n - 1) // 2, n // 2
+                    z_lo, z_hi = 0.0, 0.0
+                    for i, j in ti.ndrange((i0, i1), (j0, j1)):
+                        if self._func_zmax_pixel(frame, i, j):
+                            za = frame.vertex[i, j][2]
+                            rank = 0
+                            for i2, j2 in ti.ndrange((i0, i1), (j0, j1)):
+                                if self._func_zmax_pixel(frame, i2, j2):
+                                    zb = frame.vertex[i2, j2][2]
+                                    if zb < za or (zb == za and i2 * self.width + j2 < i * self.width + j):
+                                        rank += 1
+                            if rank == lo:
+                                z_lo = za
+                            if rank == hi:
+                                z_hi = za
+                    out = 0.5 * (z_lo + z_hi) + self.kp_behind[k] + margin
+            self.kp_zmax[k] = out
+
+    @ti.func
+    def _func_zmax_pixel(self, frame: ti.template(), i, j):
+        z = frame.vertex[i, j][2]
+        return self.person[i, j] != 0 and z > 0.0 and z == z and z < 1e30
+
+    @ti.kernel
     def _kernel_copy_segmentation(self):
         for i, j in self.person:
             self.person[i, j] = self.segmenter.person[i, j]
@@ -1002,16 +1069,17 @@ class BodyFitter:
     @ti.kernel
     def _kernel_rows(self, body: ti.template(), frame: ti.template(), nn: ti.template(), n_pts: ti.i32,
                      c_d2b: ti.f32, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32, c_lim: ti.f32,
-                     c_small: ti.f32, c_shape: ti.f32, with_jac: ti.i32, rigid: ti.i32, target: ti.i32):
+                     c_small: ti.f32, c_shape: ti.f32, with_jac: ti.i32, rigid: ti.i32, target: ti.i32,
+                     c_kpd: ti.f32):
         K = ti.static(self.K)
         B = ti.static(self.B)
         U = ti.static(self.U)
         P = ti.static(self.P_cap)
         V = ti.static(self.V)
         base_kp = ti.static(self.P_cap + self.V)
-        base_lim = ti.static(self.P_cap + self.V + 50)
-        base_small = ti.static(self.P_cap + self.V + 50 + 3 * self.K)
-        base_shape = ti.static(self.P_cap + self.V + 50 + 6 * self.K)
+        base_lim = ti.static(self.P_cap + self.V + self.n_kp_rows)
+        base_small = ti.static(self.P_cap + self.V + self.n_kp_rows + 3 * self.K)
+        base_shape = ti.static(self.P_cap + self.V + self.n_kp_rows + 6 * self.K)
         sc = self.scales[None]
         sigma = sc[0]
         intr = frame.intrinsics[None]
@@ -1065,10 +1133,39 @@ class BodyFitter:
                                 w = c_b2d * ww
                                 kind = 1
             elif r < base_lim:
-                k = (r - base_kp) // 2
-                axis = (r - base_kp) % 2
+                k = (r - base_kp) // 3
+                axis = (r - base_kp) % 3
                 obs = self.kp_obs[k]
-                if sc[3] > 0.5 and obs[2] >= kp_min_conf:
+                if axis == 2:
+                    # one-sided depth row: a seen keypoint's joint is not hidden behind the
+                    # surface seen at its pixel (plain square of the excess over kp_zmax)
+                    zmax = self.kp_zmax[k]
+                    if sc[3] > 0.5 and obs[2] >= kp_min_conf and zmax > 0.0:
+                        jt = self.kp_joint[k]
+                        vt = self.kp_vertex[k]
+                        X = ti.Vector([0.0, 0.0, 0.0])
+                        ok = 0
+                        if jt >= 0:
+                            X = body.joints[jt]
+                            ok = 1
+                        elif vt >= 0:
+                            X = body.vertices[vt]
+                            ok = 1
+                        if ok == 1:
+                            ex = ti.max(X[2] - zmax, 0.0)
+                            res = ex
+                            w = c_kpd * obs[2]
+                            e = c_kpd * obs[2] * ex * ex
+                            kind = 2
+                            pos = X
+                            nrm = ti.Vector([0.0, 0.0, 1.0])
+                            if ex <= 0.0:
+                                nrm = ti.Vector([0.0, 0.0, 0.0])
+                            vi = jt
+                            if jt < 0:
+                                vi = vt
+                                sign = 2.0
+                elif sc[3] > 0.5 and obs[2] >= kp_min_conf:
                     jt = self.kp_joint[k]
                     vt = self.kp_vertex[k]
                     X = ti.Vector([0.0, 0.0, 1.0])

@@ -19,10 +19,13 @@ from taichi.lang import impl as _ti_impl
 #: threads of the block that runs ``ti_block_masked_cholesky_solve``.
 SOLVE_BLOCK = 128
 
-#: the most unknowns ``ti_block_masked_cholesky_solve`` factors in shared memory: the packed
-#: bordered triangle plus the step, (U+1)(U+2)/2 + U float64 values, stay under the 48 KiB of
-#: static shared memory a CUDA block may have (U = 106, the built-in body's fit, takes 46.0 KiB).
-SHARED_MAX_UNKNOWNS = 108
+#: the most unknowns ``ti_block_masked_cholesky_solve`` factors in shared memory (the packed
+#: bordered triangle plus the step, (U+1)(U+2)/2 + U float64 values, must stay under the 48 KiB
+#: of static shared memory a CUDA block may have: U ≤ 108; U = 106, the built-in body's fit,
+#: takes 46.0 KiB). 0 for now: the shared path is not yet timed on a GPU (an earlier shared-memory
+#: version with three barriers a column took 0.60 ms a solve against the global path's 0.51 ms
+#: on an H200, 2026-12-20); ``benchmarks/micro_cholesky.py`` times both.
+SHARED_MAX_UNKNOWNS = 0
 
 
 def block_solve_available() -> bool:
@@ -180,9 +183,8 @@ def ti_block_masked_cholesky_solve(t, BD: ti.template(), A: ti.template(), g: ti
     subtractions differs); ``L``'s lower triangle holds the factor when the return value is 1.
 
     Up to ``SHARED_MAX_UNKNOWNS`` unknowns the factor and the step live in the block's shared
-    memory (the packed lower triangle, float64) and only the result goes to ``L`` and ``delta``;
-    larger systems work in ``L`` itself (global memory: each of the ~4U barrier steps waits on a
-    global round trip, about 10× slower at U = 106).
+    memory (``ti_packed_cholesky_solve``, one barrier a column) and only the result goes to ``L``
+    and ``delta``; larger systems work in ``L`` itself (global memory, ~4U barrier steps).
     """
     ok = 0
     if ti.static(U <= SHARED_MAX_UNKNOWNS):

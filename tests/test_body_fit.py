@@ -140,10 +140,19 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
     x[3: 3 * K] += rng.normal(0, 0.25, 3 * K - 3)          # a bent pose, some joints past limits
     x[3 * K: 3 * K + B] = rng.normal(0, 0.5, B)
     fitter.x_cur.from_numpy(x)
+    # keypoint depth bounds set so that every other seen point's row is active (its joint 3 cm
+    # past the bound) and the rest inactive (5 cm short of it)
+    o0 = np_lbs(model.data, x[3 * K: 3 * K + B], x[: 3 * K], x[3 * K + B:])
+    zj = np.array([o0["joints"][j][2] if j >= 0 else o0["vertices"][vv][2]
+                   for j, vv in zip(fitter.kp_joint_np, fitter.kp_vertex_np)])
+    zmax = np.where(np.arange(25) % 2 == 0, zj - 0.03, zj + 0.05)
+    fitter.kp_zmax.from_numpy(zmax.astype(np.float32))
+    zmax = fitter.kp_zmax.to_numpy().astype(np.float64)
     sigma = 0.05
     fitter.evaluate_current(sigma)
     rows = fitter.rows_numpy()
     P, V, Pc = rows["P"], rows["V"], rows["P_cap"]
+    NKP = fitter.n_kp_rows
     intr = f.intrinsics.to_numpy()
     fr_np = f.to_numpy()
     out32 = model.forward(x[3 * K: 3 * K + B], x[: 3 * K], x[3 * K + B:])
@@ -163,8 +172,10 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
     v = np.rint(intr[1] * vb[:, 1] / vb[:, 2] + intr[3]).astype(int)
     q = fr_np["vertex"][v, u].astype(np.float64)
     m = fr_np["normal"][v, u].astype(np.float64)
-    kp_rows = np.flatnonzero(rows["wgt"][Pc + V: Pc + V + 50] > 0)
+    kp_rows = np.flatnonzero(rows["wgt"][Pc + V: Pc + V + NKP] > 0)
     assert b2d.size >= 20 and kp_rows.size >= 20 and d2b.size >= 20
+    depth_rows = kp_rows[kp_rows % 3 == 2]
+    assert np.sum(rows["res"][Pc + V + depth_rows] > 0) >= 5 and np.sum(rows["res"][Pc + V + depth_rows] == 0) >= 5
 
     def twin(xx):
         o = np_lbs(model.data, xx[3 * K: 3 * K + B], xx[: 3 * K], xx[3 * K + B:])
@@ -172,9 +183,12 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
         r2 = np.einsum("nc,nc->n", m, o["vertices"][sample[b2d]] - q)
         r3 = []
         for rr in kp_rows:
-            k, axis = divmod(int(rr), 2)
+            k, axis = divmod(int(rr), 3)
             X = o["joints"][fitter.kp_joint_np[k]] if fitter.kp_joint_np[k] >= 0 else \
                 o["vertices"][fitter.kp_vertex_np[k]]
+            if axis == 2:                    # the one-sided depth row
+                r3.append(max(X[2] - zmax[k], 0.0))
+                continue
             f_, c_ = (intr[0], intr[2]) if axis == 0 else (intr[1], intr[3])
             r3.append(kp_scale * (f_ * X[axis] / X[2] + c_ - kp[k, axis]))
         r4 = np_limit_residual(xx[: 3 * K], prior["frames"], prior["lo"], prior["hi"],
@@ -183,7 +197,7 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
         r6 = xx[3 * K: 3 * K + B]
         return np.concatenate([r1, r2, np.array(r3), r4, r5, r6])
 
-    base_lim = Pc + V + 50
+    base_lim = Pc + V + NKP
     idx = np.concatenate([d2b, Pc + b2d, Pc + V + kp_rows, base_lim + np.arange(3 * K),
                           base_lim + 3 * K + np.arange(3, 3 * K), base_lim + 6 * K + np.arange(B)])
     r64 = twin(x)
@@ -201,6 +215,37 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
         fd = (twin(xp) - twin(xm)) / (2 * FD_STEP)
         # rows whose limit switches on/off within the step are not differentiable there
         assert np.abs(J[:, ci] - fd).max() <= TOL_JAC * max(1.0, np.abs(fd).max()), c
+
+
+def test_keypoint_depth_bounds_against_numpy(scenes, fitter):
+    """``kp_zmax``: per seen keypoint the median depth of the person pixels with a surface in its
+    window plus the point's KEYPOINT_DEPTH_BEHIND plus the margin, against numpy; 0 unseen."""
+    from tifusion.solvers.body_fit import KEYPOINT_DEPTH_BEHIND
+
+    seq, fr, _ = scenes["arms_up"]
+    f = _frame(seq, fr, with_mask=True)
+    kp = np.asarray(fr.keypoints, np.float64).copy()
+    kp[3, 2] = 0.0                                        # one point unseen
+    fitter.prepare(f, use_mask=True, keypoints=kp)
+    got = fitter.kp_zmax.to_numpy()
+    o = fitter.options
+    z = f.to_numpy()["vertex"][..., 2].astype(np.float64)
+    ok = (fitter.person.to_numpy() != 0) & np.isfinite(z) & (z > 0)
+    rad = max(2, int(round(W / 160)))
+    n_checked = 0
+    for b in range(25):
+        ref = 0.0
+        if kp[b, 2] >= o.keypoint_min_confidence:
+            u, v = int(np.rint(kp[b, 0])), int(np.rint(kp[b, 1]))
+            i0, i1, j0, j1 = max(v - rad, 0), min(v + rad + 1, H), max(u - rad, 0), min(u + rad + 1, W)
+            zz = z[i0:i1, j0:j1][ok[i0:i1, j0:j1]] if i0 < i1 and j0 < j1 else np.zeros(0)
+            if zz.size:
+                ref = float(np.median(zz)) + KEYPOINT_DEPTH_BEHIND.get(b, 0.04) + o.keypoint_depth_margin
+                n_checked += 1
+        assert abs(got[b] - ref) <= 1e-5, (b, got[b], ref)
+    assert n_checked >= 10 and got[3] == 0.0
+    fitter.prepare(f, use_mask=True)                       # no keypoints: no bounds
+    assert np.all(fitter.kp_zmax.to_numpy() == 0.0)
 
 
 def test_body_to_data_rows_classify_the_samples(scenes, fitter, model):

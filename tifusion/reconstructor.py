@@ -20,10 +20,11 @@ step with the fused surface:
    fitter's rows as the body layer), each frame starting from the body tracked alone. The
    rows fusion appended are bound to the body; after a reinitialisation of the surfel model
    every surfel is bound again.
-3. quality monitor: after frames without a person, or when a frame's tracking objective is
-   above ``refit_factor`` × the median of the last ``REFIT_WINDOW`` tracked frames', the body
-   is fitted again from the starting poses and from the last good body (status
-   "reinitialised").
+3. quality monitor: after frames without a person, when a frame's tracking objective is
+   above ``refit_factor`` × the median of the last ``REFIT_WINDOW`` tracked frames', or when a
+   confident keypoint lies farther than ``pipeline.body_refit_keypoint_m`` from its tracked
+   joint (``refit_keypoint_m``), the body is fitted again from the starting poses and from the
+   last good body (status "reinitialised").
 
 Measured on the synthetic sequences (``benchmarks/eval_tracking.py``, BENCHMARKS.md), "track"
 follows the body and "track+refine" drifts with the fused surface; "joint" is better on the CMU
@@ -81,6 +82,9 @@ class Reconstructor:
         fit_options / refine_options / binding_options: options of the three body solvers
             (``BodyFitOptions``, ``BodyRefineOptions``, ``BodyBindingOptions``); None takes the
             configuration's ``body_fit``, ``body_refine`` and ``body_binding`` sections.
+        refit_factor: the objective trigger of the quality monitor (× the recent median).
+        refit_keypoint_m: the keypoint trigger, metres (None: ``pipeline.body_refit_keypoint_m``;
+            0 off).
 
     Attributes: ``engine`` (the ``SurfelFusion``: its ``surfels``, ``graph`` and ``frame``
     fields), ``model`` (the ``SMPLModel``; its ``fields`` hold the body posed at the last frame),
@@ -89,7 +93,7 @@ class Reconstructor:
 
     def __init__(self, config: Config | None = None, model="builtin", intrinsics=None, body: bool = True,
                  fit_options=None, refine_options=None, binding_options=None, profile: bool = False,
-                 body_mode: str | None = None, refit_factor: float = 3.0):
+                 body_mode: str | None = None, refit_factor: float = 3.0, refit_keypoint_m: float | None = None):
         from .surfel_fusion import SurfelFusion
 
         self.config = config or Config()
@@ -123,6 +127,11 @@ class Reconstructor:
         self.body_mode = body_mode
         #: a tracked frame whose objective exceeds this × the recent median is fitted again
         self.refit_factor = float(refit_factor)
+        #: a tracked frame whose worst confident keypoint is off by more than this (metres in the
+        #: image plane at the person's depth) is fitted again; 0 turns the test off
+        self.refit_keypoint_m = float(self.config.pipeline.body_refit_keypoint_m if refit_keypoint_m is None
+                                      else refit_keypoint_m)
+        self.last_keypoint_error = None
         self.last_body_residual = None
         self._residuals = []
         self._x_before = None           # x of the frame before the last tracked one (the prediction)
@@ -340,6 +349,10 @@ class Reconstructor:
                 self._x_before = None
                 return STATUS_SKIPPED
             self.last_body_residual = res.residual
+            kp_err = self._keypoint_error(kp, res)
+            self.last_keypoint_error = kp_err
+            if self.refit_keypoint_m > 0 and kp_err > self.refit_keypoint_m:
+                return self._refit(frame, f"a keypoint {100 * kp_err:.0f} cm off the tracked body")
             window = self._residuals[-REFIT_WINDOW:]
             if len(window) >= 3 and res.residual > self.refit_factor * float(np.median(window)):
                 return self._refit(frame, f"tracking objective {res.residual:.3g} above {self.refit_factor:g}× "
@@ -353,6 +366,30 @@ class Reconstructor:
             b, p, tr = res.betas, res.pose, res.trans
         self.body_params = (np.asarray(b, np.float64), np.asarray(p, np.float64), np.asarray(tr, np.float64))
         return STATUS_TRACKED
+
+    def _keypoint_error(self, keypoints, res) -> float:
+        """The largest image-plane distance (metres at the person's depth: pixels × z̄ / f) between
+        a confident BODY_25 keypoint and its joint or vertex of the body ``res``; 0 without any."""
+        if keypoints is None:
+            return 0.0
+        kp = np.asarray(keypoints, np.float64).reshape(25, 3)
+        f = self._fitter
+        seen = kp[:, 2] >= f.options.keypoint_min_confidence
+        if not seen.any():
+            return 0.0
+        out = self.model.forward(res.betas, res.pose, res.trans)
+        X = np.full((25, 3), np.nan)
+        jm, vm = f.kp_joint_np, f.kp_vertex_np
+        X[jm >= 0] = np.asarray(out.joints, np.float64)[jm[jm >= 0]]
+        X[vm >= 0] = np.asarray(out.vertices, np.float64)[vm[vm >= 0]]
+        ok = seen & np.isfinite(X).all(1) & (np.nan_to_num(X[:, 2]) > 0.05)
+        if not ok.any():
+            return 0.0
+        k = self.engine.intrinsics
+        u = k.fx * X[ok, 0] / X[ok, 2] + k.cx
+        v = k.fy * X[ok, 1] / X[ok, 2] + k.cy
+        px = np.hypot(u - kp[ok, 0], v - kp[ok, 1])
+        return float(px.max() * f._kp_scale)
 
     def _joint_result(self):
         """The body the joint solve of this frame left (``BodyFitResult``); ValueError when the
