@@ -189,14 +189,16 @@ class BodyFitOptions:
     """Unitless, in [0, 1.5]. ``track`` with the frame before the last: the warm start (and the
     temporal rows' target) is the last body moved on by this fraction of its last frame-to-frame
     motion (per joint, R = (R₁ R₀ᵀ)^a R₁; translation t₁ + a (t₁ − t₀)); 0 starts at the last body."""
-    w_keypoint_depth: float = 1e-3
-    """Weight of the one-sided keypoint depth rows, m⁻²: per seen BODY_25 point (confidence ≥
-    ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z the mapped joint's
-    depth and z_max the median depth of the person pixels around the keypoint plus
-    ``KEYPOINT_DEPTH_BEHIND`` plus ``keypoint_depth_margin``: a joint the detector sees is not
-    hidden behind the surface over it (without the rows, a hand placed behind the torso on its
-    keypoint's ray costs nothing, being occluded; the CMU walk's frames 66–76 went from ~40 to
-    ~3 cm with them). 0 turns the rows off."""
+    w_keypoint_depth: float = 0.0
+    """Weight of the one-sided keypoint depth rows, m⁻² (0: off, the default): per seen BODY_25
+    point (confidence ≥ ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z
+    the mapped joint's depth and z_max the median depth of the person pixels around the keypoint
+    plus ``KEYPOINT_DEPTH_BEHIND`` plus ``keypoint_depth_margin``: a joint the detector reports
+    is taken not to hide behind the surface over it. Measured at 1e-3 (640×480, 150 frames,
+    with the keypoint refit trigger): the CMU walk 13.3 → 12.1 cm mean of per-frame maxima (a
+    hand no longer placed behind the torso on its keypoint's ray), but the turn 4.2 → 5.8 cm —
+    a detector also reports the far hand of a side-on body, which *is* behind the torso, and the
+    rows pull it onto the front. Off until keypoints carry a trustworthy visibility."""
     keypoint_depth_margin: float = 0.04
     """Metres of slack of the keypoint depth rows."""
     track_shape: bool = False
@@ -415,6 +417,8 @@ class BodyFitter:
         #: (25,) f32: the deepest a seen keypoint's joint may lie (the surface seen around its
         #: pixel plus KEYPOINT_DEPTH_BEHIND plus ``keypoint_depth_margin``), metres; 0: no bound.
         self.kp_zmax = ti.field(ti.f32, shape=25)
+        #: 0-D f32: ``keypoint_error``'s largest keypoint distance, pixels.
+        self.kp_err = ti.field(ti.f32, shape=())
         #: (25,) f32: KEYPOINT_DEPTH_BEHIND per BODY_25 point (0.04 where not named), metres.
         self.kp_behind = ti.field(ti.f32, shape=25)
         self.kp_behind.from_numpy(np.array([KEYPOINT_DEPTH_BEHIND.get(b, 0.04) for b in range(25)], np.float32))
@@ -959,6 +963,15 @@ class BodyFitter:
                              trans=x[3 * K + B:].copy(), residual=float(e), hypothesis=PREVIOUS,
                              residuals={PREVIOUS: float(e)}, points=self.num_points)
 
+    def keypoint_error(self) -> float:
+        """The largest image-plane distance between a seen keypoint of the last ``prepare`` and
+        its joint (or vertex) of the body as the model's fields are posed now, in metres at the
+        person's depth (pixels × mean depth / f); 0 without seen keypoints. One small read."""
+        if not self.has_keypoints:
+            return 0.0
+        self._kernel_keypoint_error(self.body, self._frame, float(self.options.keypoint_min_confidence))
+        return float(self.kp_err[None]) * self._kp_scale
+
     # ---- inspection (tests) ----------------------------------------------------------------
     def rows_numpy(self) -> dict:
         """Residuals, weights, energies (R,) and the Jacobian (R, U) of the last evaluation."""
@@ -1009,6 +1022,23 @@ class BodyFitter:
                                 z_hi = za
                     out = 0.5 * (z_lo + z_hi) + self.kp_behind[k] + margin
             self.kp_zmax[k] = out
+
+    @ti.kernel
+    def _kernel_keypoint_error(self, body: ti.template(), frame: ti.template(), min_conf: ti.f32):
+        intr = frame.intrinsics[None]
+        self.kp_err[None] = 0.0
+        for k in range(25):
+            obs = self.kp_obs[k]
+            jt = self.kp_joint[k]
+            vt = self.kp_vertex[k]
+            if obs[2] >= min_conf and (jt >= 0 or vt >= 0):
+                X = body.vertices[ti.max(vt, 0)]
+                if jt >= 0:
+                    X = body.joints[jt]
+                if X[2] > _MIN_Z:
+                    du = intr[0] * X[0] / X[2] + intr[2] - obs[0]
+                    dv = intr[1] * X[1] / X[2] + intr[3] - obs[1]
+                    ti.atomic_max(self.kp_err[None], ti.sqrt(du * du + dv * dv))
 
     @ti.func
     def _func_zmax_pixel(self, frame: ti.template(), i, j):

@@ -432,6 +432,34 @@ KP_LIFT_ERR = 0.10      # metres: the lifted hypothesis' main joints (mean) from
 KP_LIFT_AXIS_DEG = 20.0  # degrees: its root's up and left axes from the GT root's
 
 
+def test_keypoint_error_against_numpy(scenes, fitter, model):
+    """``keypoint_error`` (the quality monitor's keypoint trigger) against the float64 twin: the
+    largest pixel distance of a seen keypoint to its mapped joint / vertex, times z̄ / f."""
+    seq, fr, _ = scenes["turned"]
+    f = _frame(seq, fr, with_mask=True)
+    kp = np.asarray(fr.keypoints, np.float64)
+    fitter.prepare(f, use_mask=True, keypoints=kp)
+    K, B = model.num_joints, model.num_betas
+    x = fitter.hypothesis_params("a", 60.0)
+    model.pose_fields(x[3 * K: 3 * K + B], x[: 3 * K], x[3 * K + B:])
+    got = fitter.keypoint_error()
+    o = np_lbs(model.data, x[3 * K: 3 * K + B], x[: 3 * K], x[3 * K + B:])
+    intr = f.intrinsics.to_numpy().astype(np.float64)
+    best = 0.0
+    for b in range(25):
+        j, v = fitter.kp_joint_np[b], fitter.kp_vertex_np[b]
+        if kp[b, 2] < fitter.options.keypoint_min_confidence or (j < 0 and v < 0):
+            continue
+        X = o["joints"][j] if j >= 0 else o["vertices"][v]
+        d = np.hypot(intr[0] * X[0] / X[2] + intr[2] - kp[b, 0], intr[1] * X[1] / X[2] + intr[3] - kp[b, 1])
+        best = max(best, d)
+    ref = best * fitter._kp_scale
+    assert ref > 0.05                        # a wrong heading: far off
+    assert abs(got - ref) <= 1e-4 * ref + 1e-6
+    fitter.prepare(f, use_mask=True)         # no keypoints: 0
+    assert fitter.keypoint_error() == 0.0
+
+
 @pytest.mark.parametrize("name,idx", [("rest", 0), ("arms_up", 2), ("turned", 1)])
 def test_keypoint_hypothesis_starts_near_the_body(scenes, fitter, model, name, idx):
     """The keypoints lifted into 3-D by the depth under them give a start (before any LM step)

@@ -78,3 +78,29 @@ def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path):
     for t in (3, 4):
         err = 100 * np.linalg.norm(arrays["joints"][t] - gt["joints"][t], axis=1).mean()
         assert err <= TOL_FIT_CM, (t, err)
+
+
+def test_a_keypoint_far_from_the_body_refits(body, tmp_path, caplog):
+    """The quality monitor's keypoint trigger: frame 1 (true keypoints) is tracked; frame 2,
+    whose wrist keypoint sits ~0.3 m (at the person's depth) from the wrist, is fitted again
+    ("reinitialised", the reason logged)."""
+    seq_path = tmp_path / "seq"
+    generate(seq_path, SynthOptions(frames=3, width=160, height=120, motion="rest"), model=body, progress=False)
+    seq = open_sequence(seq_path)
+    frames = [seq[i] for i in range(3)]
+    assert frames[2].keypoints is not None
+    kp = np.asarray(frames[2].keypoints, np.float64).copy()
+    kp[4, 0] += 0.3 * seq.intrinsics.fx / 2.5      # BODY_25 RWrist, ~0.3 m sideways at ~2.5 m
+    kp[4, 2] = 0.9
+    frames[2].keypoints = kp
+    r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
+    try:
+        with caplog.at_level("INFO", logger="tifusion"):
+            statuses = [r.process(fr)["body_status"] for fr in frames]
+            errors = [r.last_keypoint_error]
+    finally:
+        r.release()
+    assert r.refit_keypoint_m == Config().pipeline.body_refit_keypoint_m > 0
+    assert statuses == [STATUS_REINITIALISED, STATUS_TRACKED, STATUS_REINITIALISED], statuses
+    assert errors[0] > r.refit_keypoint_m
+    assert any("off the tracked body" in rec.getMessage() for rec in caplog.records)

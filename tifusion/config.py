@@ -116,9 +116,9 @@ class PipelineOptions:
     image plane, at the person's depth: pixels × mean depth / f) is fitted again from the
     starting poses and the last body. A limb lost in a fast move (the CMU walk's kick, a swung
     arm) costs the robust objective little — its points become outliers — but its keypoint
-    shows it; measured on the walk at 640×480 (with the keypoint depth rows): mean of per-frame
-    maxima 18.4 → 12.1 cm, 9 refits in 150 frames, the wave unchanged. Frames without
-    keypoints are not affected."""
+    shows it; measured on the walk at 640×480: mean of per-frame
+    maxima 18.4 → 13.3 cm (73 frames over 10 cm instead of 108, 15 refits in 150 frames).
+    Frames without keypoints are not affected."""
 
     def validate(self) -> "PipelineOptions":
         if not 0.0 <= self.min_foreground_fraction < 1.0:

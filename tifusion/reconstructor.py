@@ -349,10 +349,12 @@ class Reconstructor:
                 self._x_before = None
                 return STATUS_SKIPPED
             self.last_body_residual = res.residual
-            kp_err = self._keypoint_error(kp, res)
-            self.last_keypoint_error = kp_err
-            if self.refit_keypoint_m > 0 and kp_err > self.refit_keypoint_m:
-                return self._refit(frame, f"a keypoint {100 * kp_err:.0f} cm off the tracked body")
+            if kp is not None and mode != "joint":
+                self.model.pose_fields(res.betas, res.pose, res.trans)
+                kp_err = self._fitter.keypoint_error()
+                self.last_keypoint_error = kp_err
+                if self.refit_keypoint_m > 0 and kp_err > self.refit_keypoint_m:
+                    return self._refit(frame, f"a keypoint {100 * kp_err:.0f} cm off the tracked body")
             window = self._residuals[-REFIT_WINDOW:]
             if len(window) >= 3 and res.residual > self.refit_factor * float(np.median(window)):
                 return self._refit(frame, f"tracking objective {res.residual:.3g} above {self.refit_factor:g}× "
@@ -366,30 +368,6 @@ class Reconstructor:
             b, p, tr = res.betas, res.pose, res.trans
         self.body_params = (np.asarray(b, np.float64), np.asarray(p, np.float64), np.asarray(tr, np.float64))
         return STATUS_TRACKED
-
-    def _keypoint_error(self, keypoints, res) -> float:
-        """The largest image-plane distance (metres at the person's depth: pixels × z̄ / f) between
-        a confident BODY_25 keypoint and its joint or vertex of the body ``res``; 0 without any."""
-        if keypoints is None:
-            return 0.0
-        kp = np.asarray(keypoints, np.float64).reshape(25, 3)
-        f = self._fitter
-        seen = kp[:, 2] >= f.options.keypoint_min_confidence
-        if not seen.any():
-            return 0.0
-        out = self.model.forward(res.betas, res.pose, res.trans)
-        X = np.full((25, 3), np.nan)
-        jm, vm = f.kp_joint_np, f.kp_vertex_np
-        X[jm >= 0] = np.asarray(out.joints, np.float64)[jm[jm >= 0]]
-        X[vm >= 0] = np.asarray(out.vertices, np.float64)[vm[vm >= 0]]
-        ok = seen & np.isfinite(X).all(1) & (np.nan_to_num(X[:, 2]) > 0.05)
-        if not ok.any():
-            return 0.0
-        k = self.engine.intrinsics
-        u = k.fx * X[ok, 0] / X[ok, 2] + k.cx
-        v = k.fy * X[ok, 1] / X[ok, 2] + k.cy
-        px = np.hypot(u - kp[ok, 0], v - kp[ok, 1])
-        return float(px.max() * f._kp_scale)
 
     def _joint_result(self):
         """The body the joint solve of this frame left (``BodyFitResult``); ValueError when the
