@@ -149,7 +149,12 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
     fitter.kp_zmax.from_numpy(zmax.astype(np.float32))
     zmax = fitter.kp_zmax.to_numpy().astype(np.float64)
     sigma = 0.05
-    fitter.evaluate_current(sigma)
+    was = fitter.options.w_keypoint_depth
+    fitter.options.w_keypoint_depth = 1e-3               # the depth rows on (off by default)
+    try:
+        fitter.evaluate_current(sigma)
+    finally:
+        fitter.options.w_keypoint_depth = was
     rows = fitter.rows_numpy()
     P, V, Pc = rows["P"], rows["V"], rows["P_cap"]
     NKP = fitter.n_kp_rows
@@ -226,8 +231,18 @@ def test_keypoint_depth_bounds_against_numpy(scenes, fitter):
     f = _frame(seq, fr, with_mask=True)
     kp = np.asarray(fr.keypoints, np.float64).copy()
     kp[3, 2] = 0.0                                        # one point unseen
-    fitter.prepare(f, use_mask=True, keypoints=kp)
-    got = fitter.kp_zmax.to_numpy()
+    was = fitter.options.w_keypoint_depth
+    fitter.options.w_keypoint_depth = 1e-3               # the depth rows on (off by default)
+    try:
+        fitter.prepare(f, use_mask=True, keypoints=kp)
+        got = fitter.kp_zmax.to_numpy()
+        fitter.prepare(f, use_mask=True)                  # no keypoints: no bounds
+        none = fitter.kp_zmax.to_numpy()
+        fitter.options.w_keypoint_depth = 0.0
+        fitter.prepare(f, use_mask=True, keypoints=kp)    # the rows off: no bounds
+        off = fitter.kp_zmax.to_numpy()
+    finally:
+        fitter.options.w_keypoint_depth = was
     o = fitter.options
     z = f.to_numpy()["vertex"][..., 2].astype(np.float64)
     ok = (fitter.person.to_numpy() != 0) & np.isfinite(z) & (z > 0)
@@ -244,8 +259,7 @@ def test_keypoint_depth_bounds_against_numpy(scenes, fitter):
                 n_checked += 1
         assert abs(got[b] - ref) <= 1e-5, (b, got[b], ref)
     assert n_checked >= 10 and got[3] == 0.0
-    fitter.prepare(f, use_mask=True)                       # no keypoints: no bounds
-    assert np.all(fitter.kp_zmax.to_numpy() == 0.0)
+    assert np.all(none == 0.0) and np.all(off == 0.0)
 
 
 def test_body_to_data_rows_classify_the_samples(scenes, fitter, model):
