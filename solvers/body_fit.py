@@ -1023,18 +1023,34 @@ class BodyFitter:
                     out = 0.5 * (z_lo + z_hi) + self.kp_behind[k] + margin
             self.kp_zmax[k] = out
 
+    @ti.func
+    def _func_keypoint_point(self, body: ti.template(), k):
+        """BODY_25 point k's body point: (X, 1 if mapped, joint or vertex index, 1.0 for a joint
+        / 2.0 for a vertex — the row kernel's ``sign`` marker)."""
+        jt = self.kp_joint[k]
+        vt = self.kp_vertex[k]
+        X = ti.Vector([0.0, 0.0, 1.0])
+        ok = 0
+        idx = jt
+        mark = 1.0
+        if jt >= 0:
+            X = body.joints[jt]
+            ok = 1
+        elif vt >= 0:
+            X = body.vertices[vt]
+            ok = 1
+            idx = vt
+            mark = 2.0
+        return X, ok, idx, mark
+
     @ti.kernel
     def _kernel_keypoint_error(self, body: ti.template(), frame: ti.template(), min_conf: ti.f32):
         intr = frame.intrinsics[None]
         self.kp_err[None] = 0.0
         for k in range(25):
             obs = self.kp_obs[k]
-            jt = self.kp_joint[k]
-            vt = self.kp_vertex[k]
-            if obs[2] >= min_conf and (jt >= 0 or vt >= 0):
-                X = body.vertices[ti.max(vt, 0)]
-                if jt >= 0:
-                    X = body.joints[jt]
+            X, ok, _i, _m = self._func_keypoint_point(body, k)
+            if obs[2] >= min_conf and ok == 1:
                 if X[2] > _MIN_Z:
                     du = intr[0] * X[0] / X[2] + intr[2] - obs[0]
                     dv = intr[1] * X[1] / X[2] + intr[3] - obs[1]
@@ -1171,16 +1187,7 @@ class BodyFitter:
                     # surface seen at its pixel (plain square of the excess over kp_zmax)
                     zmax = self.kp_zmax[k]
                     if sc[3] > 0.5 and obs[2] >= kp_min_conf and zmax > 0.0:
-                        jt = self.kp_joint[k]
-                        vt = self.kp_vertex[k]
-                        X = ti.Vector([0.0, 0.0, 0.0])
-                        ok = 0
-                        if jt >= 0:
-                            X = body.joints[jt]
-                            ok = 1
-                        elif vt >= 0:
-                            X = body.vertices[vt]
-                            ok = 1
+                        X, ok, vk, sk = self._func_keypoint_point(body, k)
                         if ok == 1:
                             ex = ti.max(X[2] - zmax, 0.0)
                             res = ex
@@ -1191,21 +1198,10 @@ class BodyFitter:
                             nrm = ti.Vector([0.0, 0.0, 1.0])
                             if ex <= 0.0:
                                 nrm = ti.Vector([0.0, 0.0, 0.0])
-                            vi = jt
-                            if jt < 0:
-                                vi = vt
-                                sign = 2.0
+                            vi = vk
+                            sign = sk
                 elif sc[3] > 0.5 and obs[2] >= kp_min_conf:
-                    jt = self.kp_joint[k]
-                    vt = self.kp_vertex[k]
-                    X = ti.Vector([0.0, 0.0, 1.0])
-                    ok = 0
-                    if jt >= 0:
-                        X = body.joints[jt]
-                        ok = 1
-                    elif vt >= 0:
-                        X = body.vertices[vt]
-                        ok = 1
+                    X, ok, vk, sk = self._func_keypoint_point(body, k)
                     if ok == 1 and X[2] > _MIN_Z:
                         f = fx
                         c0 = cx
@@ -1223,10 +1219,8 @@ class BodyFitter:
                         nrm = ti.Vector([0.0, 0.0, 0.0])
                         nrm[axis] = sc[2] * f / X[2]
                         nrm[2] = -sc[2] * f * X[axis] / (X[2] * X[2])
-                        vi = jt
-                        if jt < 0:
-                            vi = vt
-                            sign = 2.0       # marks a vertex keypoint (vertex Jacobians)
+                        vi = vk
+                        sign = sk            # 2 marks a vertex keypoint (vertex Jacobians)
             elif r < base_small:
                 j = (r - base_lim) // 3
                 a = (r - base_lim) % 3

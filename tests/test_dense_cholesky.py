@@ -60,22 +60,35 @@ def block_rigs():
 
 @pytest.mark.parametrize("n", [7, SOLVE_BLOCK, 106, 150])
 def test_block_solve_matches_numpy(block_rigs, n):
-    rig = block_rigs[n]
-    rng = np.random.default_rng(n)
+    _check_against_numpy(block_rigs[n], n, seed=n)
+
+
+def _check_against_numpy(rig, n, seed, factor=False):
+    """Step (and with ``factor`` the lower-triangular factor) against numpy with held unknowns
+    and damping, then an indefinite system refused with a zero step."""
+    rng = np.random.default_rng(seed)
     J = rng.normal(size=(3 * n, n))
     A = J.T @ J
     g = rng.normal(size=n)
     active = (rng.random(n) > 0.2).astype(np.int32)
+    if n == 1:
+        active[:] = 1
     for lam, floor, eps in ((0.0, 0.0, 0.0), (0.3, 1e-4, 1e-12)):
         rig.A.from_numpy(A)
         rig.g.from_numpy(g)
         rig.active.from_numpy(active)
+        rig.L.from_numpy(np.zeros((n, n)))
         rig.solve(lam, floor, eps)
         ref, ok = np_masked_cholesky_solve(A, g, active, lam, floor, eps)
         d = rig.delta.to_numpy()
         assert ok == 1 and rig.ok[None] == 1
         assert np.abs(d - ref).max() <= TOL_F64 * np.abs(ref).max()
         assert np.all(d[active == 0] == 0.0)
+        if factor:
+            M = np.where(np.outer(active, active) != 0, A, 0.0)
+            M[np.diag_indices(n)] = np.where(active != 0, np.diag(A) + lam * (np.diag(A) + floor) + eps, 1.0)
+            Lref = np.linalg.cholesky(M)
+            np.testing.assert_allclose(np.tril(rig.L.to_numpy()), Lref, rtol=0, atol=TOL_F64 * np.abs(Lref).max())
     bad = np.eye(n)
     bad[n // 2, n // 2] = -1.0
     rig.A.from_numpy(bad)
@@ -147,32 +160,4 @@ def packed_rigs():
 def test_packed_solve_matches_numpy(packed_rigs, n):
     """Step, factor (lower triangle) and verdict of the packed solve against numpy, with held
     unknowns and damping; an indefinite system is refused with a zero step."""
-    rig = packed_rigs[n]
-    rng = np.random.default_rng(100 + n)
-    J = rng.normal(size=(3 * n, n))
-    A = J.T @ J
-    g = rng.normal(size=n)
-    active = (rng.random(n) > 0.2).astype(np.int32)
-    if n == 1:
-        active[:] = 1
-    for lam, floor, eps in ((0.0, 0.0, 0.0), (0.3, 1e-4, 1e-12)):
-        rig.A.from_numpy(A)
-        rig.g.from_numpy(g)
-        rig.active.from_numpy(active)
-        rig.L.from_numpy(np.zeros((n, n)))
-        rig.solve(lam, floor, eps)
-        ref, ok = np_masked_cholesky_solve(A, g, active, lam, floor, eps)
-        d = rig.delta.to_numpy()
-        assert ok == 1 and rig.ok[None] == 1
-        assert np.abs(d - ref).max() <= TOL_F64 * np.abs(ref).max()
-        assert np.all(d[active == 0] == 0.0)
-        M = np.where(np.outer(active, active) != 0, A, 0.0)
-        M[np.diag_indices(n)] = np.where(active != 0, np.diag(A) + lam * (np.diag(A) + floor) + eps, 1.0)
-        Lref = np.linalg.cholesky(M)
-        np.testing.assert_allclose(np.tril(rig.L.to_numpy()), Lref, rtol=0, atol=TOL_F64 * np.abs(Lref).max())
-    bad = np.eye(n)
-    bad[n // 2, n // 2] = -1.0
-    rig.A.from_numpy(bad)
-    rig.active.from_numpy(np.ones(n, np.int32))
-    rig.solve(0.0, 0.0, 0.0)
-    assert rig.ok[None] == 0 and np.all(rig.delta.to_numpy() == 0.0)
+    _check_against_numpy(packed_rigs[n], n, seed=100 + n, factor=True)
