@@ -23,6 +23,10 @@ timeout $(lim 120) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda te
   tests/test_knn.py -k "block or nearest" > "$OUT/tests_kernels.txt" 2>&1
 tail -3 "$OUT/tests_kernels.txt"
 
+step "the dense Cholesky's paths and block sizes (U = 106): µs per solve, error against numpy"
+timeout $(lim 90) python3 -P benchmarks/micro_cholesky.py > "$OUT/micro_cholesky.txt" 2>&1
+grep -E "^\||^dense" "$OUT/micro_cholesky.txt"
+
 step "generate the 640x480 wave sequence (40 frames, clothing, object, noise)"
 SEQ=${SEQ:-/tmp/tifusion_gpu_seq}
 [ -d "$SEQ" ] || python3 -P -c "
