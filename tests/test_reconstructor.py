@@ -50,23 +50,35 @@ def test_reconstructor_runs_with_the_body(body, tmp_path):
     assert d["on_body"].sum() > 0.5 * len(d["on_body"])
 
 
-def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path):
+def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path, caplog):
     """The quality monitor: a frame with no person (empty depth) is skipped by the engine and
     the body kept; the next frame with the person fits the body again from the starting poses
-    and the last good body ("reinitialised"), and tracking goes on from there."""
+    and the last good body ("reinitialised"), and tracking goes on from there. Then the keypoint
+    trigger: frame 5, whose wrist keypoint sits ~0.3 m (at the person's depth) from the wrist,
+    is fitted again too (the reason logged)."""
     import cv2
 
     seq_path = tmp_path / "seq"
-    generate(seq_path, SynthOptions(frames=5, width=160, height=120, motion="rest"), model=body, progress=False)
+    generate(seq_path, SynthOptions(frames=6, width=160, height=120, motion="rest"), model=body, progress=False)
     empty = seq_path / "depth" / "000002.png"
     assert empty.is_file()
     cv2.imwrite(str(empty), np.zeros((120, 160), np.uint16))
     seq = open_sequence(seq_path)
     gt = seq.gt()
+    frames = [seq[i] for i in range(6)]
+    assert frames[5].keypoints is not None
+    kp = np.asarray(frames[5].keypoints, np.float64).copy()
+    kp[4, 0] += 0.3 * seq.intrinsics.fx / 2.5      # BODY_25 RWrist, ~0.3 m sideways at ~2.5 m
+    kp[4, 2] = 0.9
+    frames[5].keypoints = kp
     r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
-    infos = []
+    assert r.refit_keypoint_m == Config().pipeline.body_refit_keypoint_m > 0
+    infos, kp_errors = [], []
     try:
-        r.run(seq, callback=lambda rc, info: infos.append(info))
+        with caplog.at_level("INFO", logger="tifusion"):
+            for fr in frames:
+                infos.append(r.process(fr))
+                kp_errors.append(r.last_keypoint_error)
     finally:
         r.release()                 # its sparse grids go back to the runtime for the next one
     with pytest.raises(RuntimeError, match="released"):
@@ -74,33 +86,10 @@ def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path):
     arrays = r.body_arrays()
     assert "skipped" in infos[2]
     assert list(arrays["status"]) == [STATUS_REINITIALISED, STATUS_TRACKED, "skipped", STATUS_REINITIALISED,
-                                      STATUS_TRACKED]
+                                      STATUS_TRACKED, STATUS_REINITIALISED]
+    assert kp_errors[4] < r.refit_keypoint_m < kp_errors[5]
+    assert any("off the tracked body" in rec.getMessage() for rec in caplog.records)
     for t in (3, 4):
         err = 100 * np.linalg.norm(arrays["joints"][t] - gt["joints"][t], axis=1).mean()
         assert err <= TOL_FIT_CM, (t, err)
 
-
-def test_a_keypoint_far_from_the_body_refits(body, tmp_path, caplog):
-    """The quality monitor's keypoint trigger: frame 1 (true keypoints) is tracked; frame 2,
-    whose wrist keypoint sits ~0.3 m (at the person's depth) from the wrist, is fitted again
-    ("reinitialised", the reason logged)."""
-    seq_path = tmp_path / "seq"
-    generate(seq_path, SynthOptions(frames=3, width=160, height=120, motion="rest"), model=body, progress=False)
-    seq = open_sequence(seq_path)
-    frames = [seq[i] for i in range(3)]
-    assert frames[2].keypoints is not None
-    kp = np.asarray(frames[2].keypoints, np.float64).copy()
-    kp[4, 0] += 0.3 * seq.intrinsics.fx / 2.5      # BODY_25 RWrist, ~0.3 m sideways at ~2.5 m
-    kp[4, 2] = 0.9
-    frames[2].keypoints = kp
-    r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
-    try:
-        with caplog.at_level("INFO", logger="tifusion"):
-            statuses = [r.process(fr)["body_status"] for fr in frames]
-            errors = [r.last_keypoint_error]
-    finally:
-        r.release()
-    assert r.refit_keypoint_m == Config().pipeline.body_refit_keypoint_m > 0
-    assert statuses == [STATUS_REINITIALISED, STATUS_TRACKED, STATUS_REINITIALISED], statuses
-    assert errors[0] > r.refit_keypoint_m
-    assert any("off the tracked body" in rec.getMessage() for rec in caplog.records)
