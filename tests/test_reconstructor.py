@@ -54,23 +54,26 @@ def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path, caplog):
     """The quality monitor: a frame with no person (empty depth) is skipped by the engine and
     the body kept; the next frame with the person fits the body again from the starting poses
     and the last good body ("reinitialised"), and tracking goes on from there. Then the keypoint
-    trigger: frame 5, whose wrist keypoint sits ~0.3 m (at the person's depth) from the wrist,
-    is fitted again too (the reason logged)."""
+    trigger: frame 5, whose wrist keypoint sits ~1 m (at the person's depth) from the wrist (a
+    false detection), is fitted again too (the reason logged); the refit cannot bring the wrist
+    there (the arm is not that long), so the trigger rests and frame 6, with the same keypoint,
+    is tracked."""
     import cv2
 
     seq_path = tmp_path / "seq"
-    generate(seq_path, SynthOptions(frames=6, width=160, height=120, motion="rest"), model=body, progress=False)
+    generate(seq_path, SynthOptions(frames=7, width=160, height=120, motion="rest"), model=body, progress=False)
     empty = seq_path / "depth" / "000002.png"
     assert empty.is_file()
     cv2.imwrite(str(empty), np.zeros((120, 160), np.uint16))
     seq = open_sequence(seq_path)
     gt = seq.gt()
-    frames = [seq[i] for i in range(6)]
-    assert frames[5].keypoints is not None
-    kp = np.asarray(frames[5].keypoints, np.float64).copy()
-    kp[4, 0] += 0.3 * seq.intrinsics.fx / 2.5      # BODY_25 RWrist, ~0.3 m sideways at ~2.5 m
-    kp[4, 2] = 0.9
-    frames[5].keypoints = kp
+    frames = [seq[i] for i in range(7)]
+    for t in (5, 6):
+        assert frames[t].keypoints is not None
+        kp = np.asarray(frames[t].keypoints, np.float64).copy()
+        kp[4, 0] += 1.0 * seq.intrinsics.fx / 2.5      # BODY_25 RWrist, ~1 m sideways at ~2.5 m
+        kp[4, 2] = 0.9
+        frames[t].keypoints = kp
     r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
     assert r.refit_keypoint_m == Config().pipeline.body_refit_keypoint_m > 0
     infos, kp_errors = [], []
@@ -86,9 +89,11 @@ def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path, caplog):
     arrays = r.body_arrays()
     assert "skipped" in infos[2]
     assert list(arrays["status"]) == [STATUS_REINITIALISED, STATUS_TRACKED, "skipped", STATUS_REINITIALISED,
-                                      STATUS_TRACKED, STATUS_REINITIALISED]
-    assert kp_errors[4] < r.refit_keypoint_m < kp_errors[5]
-    assert any("off the tracked body" in rec.getMessage() for rec in caplog.records)
+                                      STATUS_TRACKED, STATUS_REINITIALISED, STATUS_TRACKED]
+    assert kp_errors[4] < r.refit_keypoint_m < min(kp_errors[5], kp_errors[6])
+    messages = [rec.getMessage() for rec in caplog.records]
+    assert any("off the tracked body" in m for m in messages)
+    assert any("the keypoint trigger rests" in m for m in messages)
     for t in (3, 4):
         err = 100 * np.linalg.norm(arrays["joints"][t] - gt["joints"][t], axis=1).mean()
         assert err <= TOL_FIT_CM, (t, err)

@@ -24,7 +24,9 @@ step with the fused surface:
    above ``refit_factor`` × the median of the last ``REFIT_WINDOW`` tracked frames', or when a
    confident keypoint lies farther than ``pipeline.body_refit_keypoint_m`` from its tracked
    joint (``refit_keypoint_m``), the body is fitted again from the starting poses and from the
-   last good body (status "reinitialised").
+   last good body (status "reinitialised"). When such a refit leaves a keypoint still that far
+   off (a wrong detection, a limb the depth cannot place), the keypoint trigger rests for
+   ``REFIT_WINDOW`` frames.
 
 Measured on the synthetic sequences (``benchmarks/eval_tracking.py``, BENCHMARKS.md), "track"
 follows the body and "track+refine" drifts with the fused surface; "joint" is better on the CMU
@@ -135,6 +137,9 @@ class Reconstructor:
         self.last_body_residual = None
         self._residuals = []
         self._x_before = None           # x of the frame before the last tracked one (the prediction)
+        #: frames left in which the keypoint trigger rests (after a refit that did not bring the
+        #: keypoints near the body: a wrong detection would otherwise refit every frame)
+        self._kp_quiet = 0
         self.body_records = []
         #: (β (B,), θ (3K,), t (3,)) of the last fitted or refined body, float64, or None.
         self.body_params = None
@@ -189,6 +194,7 @@ class Reconstructor:
                      "records": [dict(r) for r in self.body_records],
                      "residuals": [float(v) for v in self._residuals],
                      "x_before": None if self._x_before is None else np.asarray(self._x_before, np.float64),
+                     "keypoint_quiet": int(self._kp_quiet),
                      "last_residual": None if self.last_body_residual is None else float(self.last_body_residual)}
         if self._coupling is not None:
             # "joint": which nodes are bound to which body vertex (E_bind), and whether it is on
@@ -232,6 +238,7 @@ class Reconstructor:
         self._residuals = [float(v) for v in body.get("residuals", [])]
         xb = body.get("x_before")
         self._x_before = None if xb is None else np.asarray(xb, np.float64)
+        self._kp_quiet = int(body.get("keypoint_quiet", 0))
         self.last_body_residual = body.get("last_residual")
         if self.use_body and self.body_params is not None:
             self.model.forward(*self.body_params)          # the body fields posed as saved
@@ -353,8 +360,16 @@ class Reconstructor:
                 self.model.pose_fields(res.betas, res.pose, res.trans)
                 kp_err = self._fitter.keypoint_error()
                 self.last_keypoint_error = kp_err
-                if self.refit_keypoint_m > 0 and kp_err > self.refit_keypoint_m:
-                    return self._refit(frame, f"a keypoint {100 * kp_err:.0f} cm off the tracked body")
+                if self._kp_quiet > 0:
+                    self._kp_quiet -= 1
+                elif self.refit_keypoint_m > 0 and kp_err > self.refit_keypoint_m:
+                    status = self._refit(frame, f"a keypoint {100 * kp_err:.0f} cm off the tracked body")
+                    after = self._fitter.keypoint_error()
+                    if after > self.refit_keypoint_m:
+                        self._kp_quiet = REFIT_WINDOW
+                        log.info("frame %s: the refit leaves a keypoint %.0f cm off: the keypoint trigger rests "
+                                 "for %d frames", getattr(frame, "index", "?"), 100 * after, REFIT_WINDOW)
+                    return status
             window = self._residuals[-REFIT_WINDOW:]
             if len(window) >= 3 and res.residual > self.refit_factor * float(np.median(window)):
                 return self._refit(frame, f"tracking objective {res.residual:.3g} above {self.refit_factor:g}× "
