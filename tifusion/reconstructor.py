@@ -356,7 +356,8 @@ class Reconstructor:
                 self._x_before = None
                 return STATUS_SKIPPED
             self.last_body_residual = res.residual
-            if kp is not None and mode != "joint":
+            posed = kp is not None and mode != "joint"
+            if posed:
                 self.model.pose_fields(res.betas, res.pose, res.trans)
                 kp_err = self._fitter.keypoint_error()
                 self.last_keypoint_error = kp_err
@@ -377,7 +378,8 @@ class Reconstructor:
             self._residuals.append(res.residual)
             self._x_before = self._x(self.body_params)
             b, p, tr = res.betas, res.pose, res.trans
-            self.model.pose_fields(b, p, tr)
+            if not posed:                          # (the keypoint check posed them already)
+                self.model.pose_fields(b, p, tr)
         if mode in ("refine", "track+refine"):
             res = self._refiner.refine(b, p, tr, surfel_count=int(info["surfels"]))
             b, p, tr = res.betas, res.pose, res.trans
