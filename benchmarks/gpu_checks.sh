@@ -5,7 +5,10 @@
 #   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site .whl/*.whl .
 #   export PYTHONPATH=/tmp/site
 # Usage: bash benchmarks/gpu_checks.sh [SECONDS]   (the whole budget, default 560)
+#        SKIP="profile mem035" bash benchmarks/gpu_checks.sh   (leave out the steps so named)
 set -u
+SKIP=" ${SKIP:-} "
+want() { [[ "$SKIP" != *" $1 "* ]]; }
 BUDGET=${1:-560}
 OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
@@ -18,14 +21,22 @@ step() { echo "=== $1 at $(( $(date +%s) - T0 )) s"; }
 F="Potential division|pcg.py|beta = g|den = delta|\^\^\^|^$|Warning|While compiling|not int32|activate|deactivate"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 
+if want kernels; then
 step "one-block Cholesky (shared and global memory paths) and the exhaustive nearest point against numpy / cKDTree"
 timeout $(lim 120) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda tests/test_dense_cholesky.py \
   tests/test_knn.py -k "block or nearest" > "$OUT/tests_kernels.txt" 2>&1
 tail -3 "$OUT/tests_kernels.txt"
+step "the same Cholesky tests with the shared-memory path on (TIFUSION_SHARED_CHOLESKY=108)"
+TIFUSION_SHARED_CHOLESKY=108 timeout $(lim 90) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
+  tests/test_dense_cholesky.py > "$OUT/tests_cholesky_shared.txt" 2>&1
+tail -3 "$OUT/tests_cholesky_shared.txt"
+fi
 
+if want micro; then
 step "the dense Cholesky's paths and block sizes (U = 106): µs per solve, error against numpy"
 timeout $(lim 90) python3 -P benchmarks/micro_cholesky.py > "$OUT/micro_cholesky.txt" 2>&1
 grep -E "^\||^dense" "$OUT/micro_cholesky.txt"
+fi
 
 step "generate the 640x480 wave sequence (40 frames, clothing, object, noise)"
 SEQ=${SEQ:-/tmp/tifusion_gpu_seq}
@@ -37,33 +48,62 @@ generate('$SEQ', SynthOptions(frames=40, width=640, height=480, motion='wave'), 
 # PCG_UNROLL=1 bash benchmarks/gpu_checks.sh: PCG one iteration per launch in the benchmarks (the
 # unrolled kernel's ~100 s compile saved; GN + PCG is then ~2x slower), else the defaults.
 [ -n "${PCG_UNROLL:-}" ] && export TIFUSION_PCG_UNROLL=$PCG_UNROLL
+if want bench; then
 step "full system (the body tracked), PCG unroll ${TIFUSION_PCG_UNROLL:-default (unrolled: its compile takes ~100 s)}"
 timeout $(lim 240) python3 benchmarks/bench_pipeline.py --arch cuda \
   --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline.json" > "$OUT/bench_pipeline.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
+fi
 
+if want shared; then
+step "the same with the one-block Cholesky in shared memory (TIFUSION_SHARED_CHOLESKY=108)"
+TIFUSION_SHARED_CHOLESKY=108 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_shared.json" > "$OUT/bench_pipeline_shared.txt" 2>&1
+grep -v -E "$F" "$OUT/bench_pipeline_shared.txt" | tail -14
+fi
+
+if want memory; then
+step "where the GPU memory goes (0.2 GB pool; module loading lazy, then eager)"
+CUDA_MODULE_LOADING=LAZY timeout $(lim 80) python3 benchmarks/probe_gpu_memory.py --seq "$SEQ" \
+  > "$OUT/memory_lazy.txt" 2>&1
+grep -E "^\||^CUDA" "$OUT/memory_lazy.txt"
+CUDA_MODULE_LOADING=EAGER timeout $(lim 80) python3 benchmarks/probe_gpu_memory.py --seq "$SEQ" \
+  > "$OUT/memory_eager.txt" 2>&1
+grep -E "^\||^CUDA" "$OUT/memory_eager.txt"
+fi
+
+if want grid; then
 step "the same with the body's nearest vertices by the grid (the scan's baseline; kernels cached)"
 timeout $(lim 90) python3 benchmarks/bench_pipeline.py --arch cuda --body-nearest grid \
   --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_grid.json" > "$OUT/bench_pipeline_grid.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline_grid.txt" | tail -14
+fi
 
+if want profile; then
 step "kernel profile of the full system (the profiler compiles its own kernels; PCG one iteration per launch)"
 TIFUSION_PCG_UNROLL=1 timeout $(lim 170) python3 benchmarks/bench_pipeline.py --arch cuda \
   --seq "$SEQ" --frames 10 --warmup 4 --kernel-profile > "$OUT/kernel_profile.txt" 2>&1
 grep -E "^\[" "$OUT/kernel_profile.txt" | head -40
+fi
 
+if want mem035; then
 step "full system with Taichi's memory pool at 0.35 GB (peak process memory)"
 timeout $(lim 70) python3 benchmarks/bench_pipeline.py --arch cuda \
   --seq "$SEQ" --frames 16 --device-memory-gb 0.35 --json "$OUT/bench_pipeline_mem035.json" > "$OUT/bench_pipeline_mem035.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline_mem035.txt" | tail -4
+fi
 
+if want bodytests; then
 step "body fit tests on CUDA"
 timeout $(lim 240) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
   tests/test_body_fit.py > "$OUT/tests_body_fit.txt" 2>&1
 tail -4 "$OUT/tests_body_fit.txt"
+fi
 
+if want jointtests; then
 step "joint motion tests on CUDA"
 timeout $(lim 300) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
   tests/test_joint_motion.py > "$OUT/tests_joint.txt" 2>&1
 tail -4 "$OUT/tests_joint.txt"
+fi
 step end

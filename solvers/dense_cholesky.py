@@ -12,6 +12,8 @@ no launch per column and no host round trip:
   dependent memory accesses took milliseconds per solve: measured on an H200, 2026-12-19).
 """
 
+import os
+
 import numpy as np
 import taichi as ti
 from taichi.lang import impl as _ti_impl
@@ -24,8 +26,9 @@ SOLVE_BLOCK = 128
 #: of static shared memory a CUDA block may have: U ≤ 108; U = 106, the built-in body's fit,
 #: takes 46.0 KiB). 0 for now: the shared path is not yet timed on a GPU (an earlier shared-memory
 #: version with three barriers a column took 0.60 ms a solve against the global path's 0.51 ms
-#: on an H200, 2026-12-20); ``benchmarks/micro_cholesky.py`` times both.
-SHARED_MAX_UNKNOWNS = 0
+#: on an H200, 2026-12-20); ``benchmarks/micro_cholesky.py`` times both. A benchmark may set it
+#: by the environment variable ``TIFUSION_SHARED_CHOLESKY`` (read at import; at most 108).
+SHARED_MAX_UNKNOWNS = min(int(os.environ.get("TIFUSION_SHARED_CHOLESKY", "0") or 0), 108)
 
 
 def block_solve_available() -> bool:

@@ -1,0 +1,78 @@
+"""Where the process's GPU memory goes: nvidia-smi's figure for this process at each stage.
+
+    python benchmarks/probe_gpu_memory.py --seq SEQ [--device-memory-gb 0.2] [--frames 6]
+
+Stages: after ``ti.init`` and one trivial kernel (the CUDA context, Taichi's runtime and its
+memory pool), after the ``Reconstructor`` is built (its fields), after the first frame (the
+first-frame body fit: most kernels compiled and loaded), and after ``--frames`` frames. Run it
+with ``CUDA_MODULE_LOADING=LAZY`` and without to see what loading every kernel's module costs.
+Prints a table (MiB); the differences between rows are what each stage added.
+"""
+
+import argparse
+import os
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+from bench_pipeline import gpu_memory_mb  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seq", required=True)
+    ap.add_argument("--frames", type=int, default=6)
+    ap.add_argument("--device-memory-gb", type=float, default=0.2)
+    ap.add_argument("--body-mode", default="track")
+    args = ap.parse_args(argv)
+
+    import taichi as ti
+
+    import tifusion
+    from tifusion.config import Config
+    from tifusion.io import open_sequence
+    from tifusion.reconstructor import Reconstructor
+
+    rows = []
+
+    def mark(name):
+        ti.sync()
+        rows.append((name, gpu_memory_mb()))
+
+    tifusion.init("cuda", device_memory_GB=args.device_memory_gb)
+    probe = ti.field(ti.f32, shape=4)
+
+    @ti.kernel
+    def touch():
+        for i in probe:
+            probe[i] = i
+
+    touch()
+    mark(f"ti.init (pool {args.device_memory_gb} GB) + one kernel")
+    seq = open_sequence(args.seq)
+    rec = Reconstructor(Config(), model="builtin", intrinsics=seq.intrinsics, body=True, body_mode=args.body_mode)
+    mark("Reconstructor built")
+    for i, fr in enumerate(seq.frames(prefetch=2)):
+        if i >= args.frames:
+            break
+        rec.process(fr)
+        if i == 0:
+            mark("first frame (body fit)")
+    mark(f"after {args.frames} frames")
+    print(f"CUDA_MODULE_LOADING={os.environ.get('CUDA_MODULE_LOADING', '(unset)')}")
+    print("| stage | process GPU memory (MiB) | added |\n|---|---:|---:|")
+    last = 0.0
+    for name, m in rows:
+        m = float("nan") if m is None else m
+        print(f"| {name} | {m:.0f} | {m - last:+.0f} |")
+        last = m
+    try:
+        ti.profiler.print_memory_profiler_info()
+    except Exception as e:  # the memory profiler is not on every arch / version
+        print(f"(no Taichi memory profile: {e})")
+    rec.release()
+
+
+if __name__ == "__main__":
+    main()
