@@ -59,6 +59,9 @@ def main(argv=None):
     ap.add_argument("--body-nearest", default="auto", choices=["auto", "scan", "grid"],
                     help="the body fit's nearest vertices after the first frame: the exhaustive scan, the grid, "
                          "or the arch's default (the scan on CUDA) — to time one against the other in one run")
+    ap.add_argument("--cprofile", action="store_true",
+                    help="Python's cProfile over the frames after the warm-up: where the host's time goes "
+                         "(kernel launches, uploads, reads, numpy); prints the top functions")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -99,6 +102,11 @@ def main(argv=None):
     counter = LaunchCounter()
     synced, plain, launches, reads, first = [], [], [], [], None
     peak = 0.0
+    prof = None
+    if args.cprofile:
+        import cProfile
+
+        prof = cProfile.Profile()
     t_all = time.perf_counter()
     for i, fr in enumerate(seq.frames(prefetch=4)):
         if i >= args.frames:
@@ -106,6 +114,8 @@ def main(argv=None):
         if args.kernel_profile and i == args.warmup:
             ti.sync()
             ti.profiler.clear_kernel_profiler_info()
+        if prof is not None and i == args.warmup:
+            prof.enable()
         unsynced = i % 2 == 1
         rec.engine.profile = not unsynced
         counter.launches = counter.reads = 0
@@ -132,11 +142,14 @@ def main(argv=None):
             if m is not None:
                 peak = max(peak, m)
     elapsed = time.perf_counter() - t_all
+    if prof is not None:
+        prof.disable()
     if arch == "cuda":
         m = gpu_memory_mb()
         if m is not None:
             peak = max(peak, m)
-    stages = ["upload", "preprocess", "rigid_icp", "warp_solve", "fusion", "graph", "body", "total"]
+    stages = ["upload", "preprocess", "rigid_icp", "warp_solve", "fusion", "graph", "body", "body_track",
+              "body_check", "body_bind", "total"]
     med = {s: statistics.median([r[s] for r in synced if s in r]) for s in stages if any(s in r for r in synced)}
     frame_ms = statistics.median([r["wall"] for r in plain]) if plain else float("nan")
     status = {}
@@ -156,6 +169,17 @@ def main(argv=None):
     print(f"surfels {last.get('surfels')}, nodes {last.get('nodes')}; body status counts {status}")
     if peak:
         print(f"peak GPU memory of the process (nvidia-smi) {peak:.0f} MiB")
+    if prof is not None:
+        import io
+        import pstats
+
+        n_prof = max(len(synced) + len(plain), 1)
+        for key in ("tottime", "cumulative"):
+            buf = io.StringIO()
+            pstats.Stats(prof, stream=buf).sort_stats(key).print_stats(45)
+            print(f"\ncProfile over the {n_prof} frames after the warm-up, by {key} (seconds in all; "
+                  f"divide by {n_prof} for a frame)")
+            print("\n".join(buf.getvalue().splitlines()[6:]))
     if args.kernel_profile:
         ti.sync()
         print(f"\nkernel profile: totals over the {len(synced) + len(plain)} frames after the warm-up")

@@ -23,8 +23,8 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 
 if want kernels; then
 step "one-block Cholesky (shared and global memory paths) and the exhaustive nearest point against numpy / cKDTree"
-timeout $(lim 120) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda tests/test_dense_cholesky.py \
-  tests/test_knn.py -k "block or nearest" > "$OUT/tests_kernels.txt" 2>&1
+timeout $(lim 150) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda tests/test_dense_cholesky.py \
+  tests/test_knn.py tests/test_body_fit.py -k "block or nearest or fused" > "$OUT/tests_kernels.txt" 2>&1
 tail -3 "$OUT/tests_kernels.txt"
 step "the same Cholesky tests with the shared-memory path on (TIFUSION_SHARED_CHOLESKY=108)"
 TIFUSION_SHARED_CHOLESKY=108 timeout $(lim 90) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
@@ -55,6 +55,13 @@ timeout $(lim 240) python3 benchmarks/bench_pipeline.py --arch cuda \
 grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
 fi
 
+if want unfused; then
+step "the same with the body's LM iteration as ten launches (TIFUSION_BODY_FUSED=0, the baseline)"
+TIFUSION_BODY_FUSED=0 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_unfused.json" > "$OUT/bench_pipeline_unfused.txt" 2>&1
+grep -v -E "$F" "$OUT/bench_pipeline_unfused.txt" | tail -14
+fi
+
 if want shared; then
 step "the same with the one-block Cholesky in shared memory (TIFUSION_SHARED_CHOLESKY=108)"
 TIFUSION_SHARED_CHOLESKY=108 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
@@ -70,6 +77,13 @@ grep -E "^\||^CUDA" "$OUT/memory_lazy.txt"
 CUDA_MODULE_LOADING=EAGER timeout $(lim 80) python3 benchmarks/probe_gpu_memory.py --seq "$SEQ" \
   > "$OUT/memory_eager.txt" 2>&1
 grep -E "^\||^CUDA" "$OUT/memory_eager.txt"
+fi
+
+if want cprofile; then
+step "where the host's time goes (cProfile over the frames after the warm-up)"
+timeout $(lim 120) python3 benchmarks/bench_pipeline.py --arch cuda --seq "$SEQ" --frames 20 --cprofile \
+  > "$OUT/cprofile.txt" 2>&1
+grep -v -E "$F" "$OUT/cprofile.txt" | grep -A 28 "by tottime" | head -30
 fi
 
 if want grid; then

@@ -73,6 +73,7 @@ accept/reject task (λ ÷ 3 on success, × 4 on failure). The host reads the sta
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import taichi as ti
@@ -85,7 +86,7 @@ from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_wor
                              ti_lane_partial_sums, ti_masked_cholesky_solve)
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions, NearestPoint
-from .lbs import pose_from_vector
+from .lbs import pose_from_vector, ti_pose_from_vector
 from .person_segmentation import PersonSegmenter, SegmentationOptions
 
 #: Starting poses of the hypotheses, in the body's frame (+x the body's left, +y up, +z its
@@ -429,6 +430,10 @@ class BodyFitter:
         #: to build: the GPU's default) or by ``BodyKNN``'s grid (the CPU's); the same vertices.
         self.exhaustive_nearest = block_solve_available() if exhaustive_nearest is None else bool(exhaustive_nearest)
         self.nearest = NearestPoint(self.P_cap, model.num_vertices)
+        #: with the exhaustive scan, each LM iteration is one launch (``_kernel_iterate``) instead
+        #: of ten (each launch from Python costs tens of µs); the same arithmetic either way. A
+        #: benchmark may turn it off by the environment (``TIFUSION_BODY_FUSED=0``).
+        self.fused = os.environ.get("TIFUSION_BODY_FUSED", "1") != "0"
 
         # ---- LM state and scratch ------------------------------------------------------------
         #: (U,) f64: current and trial unknowns (θ radians, β, translation metres); (U,) i32 free.
@@ -854,7 +859,19 @@ class BodyFitter:
         self._eval(self.x_cur, True, 0)
 
     def iterate(self, sigma):
-        """One LM iteration at robust scale σ (metres); launches only."""
+        """One LM iteration at robust scale σ (metres); launches only (one, with ``fused`` and
+        the exhaustive nearest scan: ``_kernel_iterate``)."""
+        if self.fused and self.exhaustive_nearest and self.nearest.works():
+            if self.block_solve and not block_solve_works(self.U):
+                self.block_solve = False
+            o = self.options
+            self._kernel_iterate(self.body, self._frame, bool(self._rigid), self.num_points, self.model.num_vertices,
+                                 o.w_data_to_body / max(self.num_points, 1), o.w_body_to_data / self.V,
+                                 self._w_kp / 25.0, o.keypoint_min_confidence, o.w_joint_limit, self._w_rot,
+                                 o.w_shape, o.w_keypoint_depth, float(sigma), o.keypoint_sigma_px * self._kp_scale,
+                                 self._kp_scale, 1.0 if self.has_keypoints else 0.0,
+                                 o.occlusion_margin if o.occlusion_margin > 0 else 1e9)
+            return
         self._set_scales(sigma)
         self._eval(self.x_cur, True, 0)
         self._kernel_normal_equations(self.num_points)
@@ -1117,6 +1134,15 @@ class BodyFitter:
                      c_d2b: ti.f32, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32, c_lim: ti.f32,
                      c_small: ti.f32, c_shape: ti.f32, with_jac: ti.i32, rigid: ti.i32, target: ti.i32,
                      c_kpd: ti.f32):
+        self._func_rows(body, frame, nn, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small, c_shape,
+                        with_jac, rigid, target, c_kpd, self.scales[None])
+
+    @ti.func
+    def _func_rows(self, body: ti.template(), frame: ti.template(), nn: ti.template(), n_pts, c_d2b, c_b2d,
+                   c_kp, kp_min_conf, c_lim, c_small, c_shape, with_jac, rigid, target, c_kpd, sc):
+        """The rows, their IRLS weights and energies, the Jacobian (``with_jac``) and their sum
+        into E(x_cur) (``target`` 0) or E(x_trial) (1); ``sc`` the 5 scales of ``scales``.
+        Top-level loops (the kernel's parallel tasks)."""
         K = ti.static(self.K)
         B = ti.static(self.B)
         U = ti.static(self.U)
@@ -1126,7 +1152,6 @@ class BodyFitter:
         base_lim = ti.static(self.P_cap + self.V + self.n_kp_rows)
         base_small = ti.static(self.P_cap + self.V + self.n_kp_rows + 3 * self.K)
         base_shape = ti.static(self.P_cap + self.V + self.n_kp_rows + 6 * self.K)
-        sc = self.scales[None]
         sigma = sc[0]
         intr = frame.intrinsics[None]
         fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
@@ -1313,6 +1338,10 @@ class BodyFitter:
 
     @ti.kernel
     def _kernel_normal_equations(self, n_pts: ti.i32):
+        self._func_normal_equations(n_pts)
+
+    @ti.func
+    def _func_normal_equations(self, n_pts):
         """JᵀWJ and JᵀWr over the live rows: the n_pts point rows, then every row from P_cap on.
 
         On CUDA each (pair, lane) thread sums every ``NE_LANES``-th live row (a warp reads
@@ -1373,6 +1402,10 @@ class BodyFitter:
 
     @ti.kernel
     def _kernel_solve_block(self):
+        self._func_solve_block()
+
+    @ti.func
+    def _func_solve_block(self):
         U = ti.static(self.U)
         ti.loop_config(block_dim=SOLVE_BLOCK)
         for t in range(SOLVE_BLOCK):
@@ -1391,6 +1424,10 @@ class BodyFitter:
 
     @ti.kernel
     def _kernel_solve(self):
+        self._func_solve()
+
+    @ti.func
+    def _func_solve(self):
         U = ti.static(self.U)
         for _ in range(1):
             lam = self.lam[None]
@@ -1404,6 +1441,10 @@ class BodyFitter:
 
     @ti.kernel
     def _kernel_accept(self):
+        self._func_accept()
+
+    @ti.func
+    def _func_accept(self):
         for _ in range(1):
             if self.solve_ok[None] == 1 and self.e_trial[None] < self.e_cur[None]:
                 for i in range(self.U):
@@ -1413,6 +1454,31 @@ class BodyFitter:
                 self.accepted[None] += 1
             else:
                 self.lam[None] = ti.min(self.lam[None] * 4.0, 1e9)
+
+    @ti.kernel
+    def _kernel_iterate(self, body: ti.template(), frame: ti.template(), rigid: ti.template(), n_pts: ti.i32,
+                        n_vertices: ti.i32, c_d2b: ti.f32, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32,
+                        c_lim: ti.f32, c_small: ti.f32, c_shape: ti.f32, c_kpd: ti.f32, sigma: ti.f32,
+                        kp_sigma: ti.f32, kp_scale: ti.f32, kp_on: ti.f32, occlusion: ti.f32):
+        """One LM iteration in one launch (``iterate`` with the exhaustive nearest scan): the body
+        at x_cur with its Jacobians, nearest vertices, rows, normal equations, the damped solve
+        into x_trial, the body at x_trial, its rows, and the step's acceptance — each stage the
+        same code as the separate kernels', as this kernel's tasks."""
+        sc = ti.Vector([sigma, kp_sigma, kp_scale, kp_on, occlusion])
+        ti_pose_from_vector(body, self.x_cur, ti.static(not rigid))
+        self.nearest.func_query(body.vertices, n_vertices, self.points, n_pts, self.knn_out.indices)
+        self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,
+                        c_shape, 1, ti.static(1 if rigid else 0), 0, c_kpd, sc)
+        self._func_normal_equations(n_pts)
+        if ti.static(self.block_solve):
+            self._func_solve_block()
+        else:
+            self._func_solve()
+        ti_pose_from_vector(body, self.x_trial, False)
+        self.nearest.func_query(body.vertices, n_vertices, self.points, n_pts, self.knn_out.indices)
+        self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,
+                        c_shape, 0, ti.static(1 if rigid else 0), 1, c_kpd, sc)
+        self._func_accept()
 
     @ti.kernel
     def _kernel_reset_lm(self, lam: ti.f64):

@@ -657,6 +657,12 @@ class NearestPoint:
     @ti.kernel
     def _kernel_query(self, points: ti.template(), n: ti.i32, queries: ti.template(), m: ti.i32,
                       indices: ti.template()):
+        self.func_query(points, n, queries, m, indices)
+
+    @ti.func
+    def func_query(self, points: ti.template(), n, queries: ti.template(), m, indices: ti.template()):
+        """``query``'s two top-level loops, for a caller's kernel (its top level: they run as the
+        kernel's parallel tasks); ``n`` ≤ the point capacity, ``m`` ≤ the query capacity."""
         Q = ti.static(self.query_capacity)
         # (query, chunk) threads, the queries of one chunk adjacent: a warp reads the same point.
         for t in range(Q * self.chunks):

@@ -200,12 +200,19 @@ def _kernel_params_from_vector(body: ti.template(), x: ti.template()):
     _func_params_from_vector(body, x)
 
 
-@ti.kernel
-def _kernel_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.template()):
+@ti.func
+def ti_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.template()):
+    """``pose_from_vector``'s stages for a caller's kernel, called at its top level (their loops
+    run as that kernel's parallel tasks); ``jacobian`` a Python bool."""
     _func_params_from_vector(body, x)
     _func_lbs(body)
     if ti.static(jacobian):
         _func_lbs_jacobian(body)
+
+
+@ti.kernel
+def _kernel_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.template()):
+    ti_pose_from_vector(body, x, jacobian)
 
 
 def params_from_vector(body, x) -> None:

@@ -338,6 +338,35 @@ def test_exhaustive_nearest_gives_the_grid_rows(scenes, fitter, model):
     assert abs(e_scan - e_grid) <= 1e-4 * abs(e_grid)
 
 
+def test_fused_iteration_matches_the_separate_kernels(scenes, fitter):
+    """With the exhaustive scan an LM iteration is one launch (``_kernel_iterate``): the same
+    stages in the same order, so the same unknowns, objective and accepted steps as the
+    separate kernels (to float32 rounding), in a rigid and a full stage (keypoints on)."""
+    seq, fr, _ = scenes["turned"]
+    f = _frame(seq, fr, with_mask=True)
+    fitter.prepare(f, use_mask=True, keypoints=fr.keypoints)
+    x0 = fitter.hypothesis_params("a", 150.0)
+    was = fitter.exhaustive_nearest, fitter.fused
+    out = {}
+    try:
+        fitter.exhaustive_nearest = True
+        for fused in (False, True):
+            fitter.fused = fused
+            xr, er, nr = fitter.run_stage(x0, 2, [0.08, 0.06], rigid=True)
+            x, e, n = fitter.run_stage(xr, 3, [0.06, 0.04, 0.03])
+            out[fused] = (xr, er, nr, x, e, n)
+    finally:
+        fitter.exhaustive_nearest, fitter.fused = was
+    sep, one = out[False], out[True]
+    assert sep[2] >= 1 and sep[5] >= 1               # steps were taken in both stages
+    assert np.abs(sep[3] - x0).max() > 1e-3
+    for i in (0, 3):                                  # unknowns (float32 rows: the compiler may
+        np.testing.assert_allclose(one[i], sep[i], rtol=0, atol=1e-6)   # contract them differently)
+    for i in (1, 4):
+        assert abs(one[i] - sep[i]) <= 1e-5 * abs(sep[i])
+    assert (one[2], one[5]) == (sep[2], sep[5])
+
+
 def test_rigid_columns_match_the_full_jacobian(scenes, fitter, model):
     """The rigid stage forms the root-rotation and translation columns in the row kernel (no LBS
     Jacobian pass): they must equal the full pass's columns at the same x, every row kind."""

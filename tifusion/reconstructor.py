@@ -44,6 +44,7 @@ import logging
 import time
 
 import numpy as np
+import taichi as ti
 
 from .config import Config
 
@@ -355,6 +356,7 @@ class Reconstructor:
                 log.warning("frame %s: body not tracked: %s", getattr(frame, "index", "?"), exc)
                 self._x_before = None
                 return STATUS_SKIPPED
+            self._lap(info, "body_track")
             self.last_body_residual = res.residual
             posed = kp is not None and mode != "joint"
             if posed:
@@ -380,11 +382,22 @@ class Reconstructor:
             b, p, tr = res.betas, res.pose, res.trans
             if not posed:                          # (the keypoint check posed them already)
                 self.model.pose_fields(b, p, tr)
+            self._lap(info, "body_check")
         if mode in ("refine", "track+refine"):
             res = self._refiner.refine(b, p, tr, surfel_count=int(info["surfels"]))
             b, p, tr = res.betas, res.pose, res.trans
         self.body_params = (np.asarray(b, np.float64), np.asarray(p, np.float64), np.asarray(tr, np.float64))
         return STATUS_TRACKED
+
+    def _lap(self, info, name: str) -> None:
+        """With the engine's ``profile`` on: the device synced and ``info[name]`` = ms since the
+        last lap (the body stage's parts: the tracking solve, the checks, the binding)."""
+        if not self.engine.profile:
+            return
+        ti.sync()
+        now = time.perf_counter()
+        info[name] = 1e3 * (now - self._t_lap)
+        self._t_lap = now
 
     def _joint_result(self):
         """The body the joint solve of this frame left (``BodyFitResult``); ValueError when the
@@ -431,7 +444,7 @@ class Reconstructor:
             self._coupling.restore_fitter()
         if not self.use_body:
             return info
-        t0 = time.perf_counter()
+        t0 = self._t_lap = time.perf_counter()
         if "skipped" in info:
             self._x_before = None
             if self.body_params is not None:
@@ -450,6 +463,7 @@ class Reconstructor:
                     self._bind_all(int(info["surfels"]))
             elif info.get("append_count"):
                 self._binder.classify_and_bind(int(info["append_start"]), int(info["append_count"]))
+            self._lap(info, "body_bind")
         ms = 1e3 * (time.perf_counter() - t0)
         info["body"] = ms
         info["body_status"] = status
