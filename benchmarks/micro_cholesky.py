@@ -50,12 +50,17 @@ rng = np.random.default_rng(0)
 J = rng.normal(size=(3 * U, U))
 A = J.T @ J
 g = rng.normal(size=U)
-act = (rng.random(U) > 0.1).astype(np.int32)
-ref, _ = np_masked_cholesky_solve(A, g, act, 0.1, 0.0, 1e-12)
-print(f"dense damped Cholesky solve, U = {U}, {REPEAT} solves per variant")
-print("| path | block | µs per solve | status | relative error |\n|---|---:|---:|---:|---:|")
-for path in ("global", "shared"):
-    for bd in (128, 256, 512):
+# held unknowns: none (a fit stage with β free and nothing locked), and the frame-to-frame
+# tracking's 37 of 106 (the locked finger / hip-link / neck joints, β held), spread over the vector
+held_track = np.zeros(U, np.int32)
+held_track[rng.permutation(U)[: round(U * 37 / 106)]] = 1
+patterns = {"all free": np.ones(U, np.int32), "tracking (35 % held)": 1 - held_track}
+print(f"dense damped Cholesky solve, U = {U}, {REPEAT} solves per variant (held columns are skipped)")
+print("| path | block | unknowns | µs per solve | status | relative error |\n|---|---:|---|---:|---:|---:|")
+for path, bd, pname in [(p, b, q) for p in ("global", "shared") for b in (128, 256, 512) for q in patterns]:
+    act = patterns[pname]
+    ref, _ = np_masked_cholesky_solve(A, g, act, 0.1, 0.0, 1e-12)
+    if True:
         try:
             rig = Rig(path, bd)
             rig.A.from_numpy(A)
@@ -70,6 +75,6 @@ for path in ("global", "shared"):
             recs = ti.profiler.get_kernel_profiler_total_time()
             d = rig.delta.to_numpy()
             err = float(np.abs(d - ref).max() / np.abs(ref).max())
-            print(f"| {path} | {bd} | {1e6 * recs / REPEAT:.1f} | {rig.ok[None]} | {err:.2e} |", flush=True)
+            print(f"| {path} | {bd} | {pname} | {1e6 * recs / REPEAT:.1f} | {rig.ok[None]} | {err:.2e} |", flush=True)
         except Exception as exc:
-            print(f"| {path} | {bd} | failed: {type(exc).__name__}: {str(exc)[:200]} | | |", flush=True)
+            print(f"| {path} | {bd} | {pname} | failed: {type(exc).__name__}: {str(exc)[:200]} | | |", flush=True)

@@ -261,49 +261,59 @@ def ti_packed_cholesky_solve(t, BD: ti.template(), S: ti.template(), X: ti.templ
     _sync(BD)
     ok = 1
     s_prev = ti.cast(1.0, ti.f64)
+    prev = -1                                  # the last active column stepped
     for j in range(U):
-        s = S[_tri(j, j)]
-        if s <= 1e-30 or s != s:
-            ok = 0
-        if ok == 1:
-            inv_s = 1.0 / s
-            n = M - 1 - j                      # trailing rows j+1..U
-            total = n * (n + 1) // 2
-            q = t
-            while q < total:
-                r = _tri_row(q)
-                i = j + 1 + r
-                c = j + 1 + q - r * (r + 1) // 2
-                if c < U:
-                    S[_tri(i, c)] = S[_tri(i, c)] - S[_tri(i, j)] * S[_tri(c, j)] * inv_s
-                q += BD
-            if j >= 1:                         # column j − 1, idle in this step
-                d_prev = ti.sqrt(s_prev)
-                inv_d = 1.0 / d_prev
-                i2 = j + t
-                while i2 < M:
-                    S[_tri(i2, j - 1)] = S[_tri(i2, j - 1)] * inv_d
-                    i2 += BD
-                if t == 0:
-                    S[_tri(j - 1, j - 1)] = d_prev
-        s_prev = s
-        _sync(BD)
-    if ok == 1:                                # the last column
-        d_last = ti.sqrt(s_prev)
-        if t == 0:
-            S[_tri(U - 1, U - 1)] = d_last
-            S[_tri(U, U - 1)] = S[_tri(U, U - 1)] / d_last
+        # a held unknown's column is the identity's (pivot 1, nothing below it, 0 in the
+        # bordered row): its step changes nothing and is skipped (every thread alike)
+        if active[j] != 0:
+            s = S[_tri(j, j)]
+            if s <= 1e-30 or s != s:
+                ok = 0
+            if ok == 1:
+                inv_s = 1.0 / s
+                n = M - 1 - j                  # trailing rows j+1..U
+                total = n * (n + 1) // 2
+                q = t
+                while q < total:
+                    r = _tri_row(q)
+                    i = j + 1 + r
+                    c = j + 1 + q - r * (r + 1) // 2
+                    if c < U:
+                        S[_tri(i, c)] = S[_tri(i, c)] - S[_tri(i, j)] * S[_tri(c, j)] * inv_s
+                    q += BD
+                if prev >= 0:                  # the previous active column, idle in this step
+                    d_prev = ti.sqrt(s_prev)
+                    inv_d = 1.0 / d_prev
+                    i2 = prev + 1 + t
+                    while i2 < M:
+                        S[_tri(i2, prev)] = S[_tri(i2, prev)] * inv_d
+                        i2 += BD
+                    if t == 0:
+                        S[_tri(prev, prev)] = d_prev
+            s_prev = s
+            prev = j
+            _sync(BD)
+    if ok == 1:
+        if prev >= 0:                          # the last active column (below it: held rows, 0)
+            d_last = ti.sqrt(s_prev)
+            if t == 0:
+                S[_tri(prev, prev)] = d_last
+                S[_tri(U, prev)] = S[_tri(U, prev)] / d_last
         _sync(BD)
         for kk in range(U):                    # backward: Lᵀ δ = y, y in row U
             k = U - 1 - kk
-            xk = S[_tri(U, k)] / S[_tri(k, k)]
-            if t == 0:
-                X[k] = xk
-            i3 = t
-            while i3 < k:
-                S[_tri(U, i3)] = S[_tri(U, i3)] - S[_tri(k, i3)] * xk
-                i3 += BD
-            _sync(BD)
+            if active[k] != 0:
+                xk = S[_tri(U, k)] / S[_tri(k, k)]
+                if t == 0:
+                    X[k] = xk
+                i3 = t
+                while i3 < k:
+                    S[_tri(U, i3)] = S[_tri(U, i3)] - S[_tri(k, i3)] * xk
+                    i3 += BD
+                _sync(BD)
+            elif t == 0:
+                X[k] = 0.0
+        _sync(BD)
         p1 = t
         while p1 < NT - M:                     # the factor out, for callers that use it
             i = _tri_row(p1)
@@ -332,7 +342,8 @@ def _block_solve_shared(t, BD: ti.template(), A: ti.template(), g: ti.template()
 def _block_solve_global(t, BD: ti.template(), A: ti.template(), g: ti.template(), active: ti.template(),
                         L: ti.template(), delta: ti.template(), U: ti.template(), lam, floor, eps,
                         flag: ti.template()):
-    """The global-memory path of ``ti_block_masked_cholesky_solve`` (any U)."""
+    """The global-memory path of ``ti_block_masked_cholesky_solve`` (any U); with BD = 1 it runs
+    in one thread on any backend (the CPU tests check it so)."""
     i0 = t
     while i0 < U * U:
         a = i0 // U
@@ -348,55 +359,60 @@ def _block_solve_global(t, BD: ti.template(), A: ti.template(), g: ti.template()
         i1 += BD
     if t == 0:
         flag[None] = 1
-    _block_sync()
+    _sync(BD)
     for j in range(U):
-        if t == 0 and flag[None] == 1:
-            s = L[j, j]
-            if s <= 1e-30 or s != s:
-                flag[None] = 0
-            else:
-                L[j, j] = ti.sqrt(s)
-        _block_sync()
-        if flag[None] == 1:
-            d = L[j, j]
-            i = j + 1 + t
-            while i < U:
-                L[i, j] = L[i, j] / d
-                i += BD
-        _block_sync()
-        if flag[None] == 1:
-            n = U - j - 1
-            q = t
-            while q < n * n:
-                i = j + 1 + q // n
-                c = j + 1 + q % n
-                if c <= i:
-                    L[i, c] = L[i, c] - L[i, j] * L[c, j]
-                q += BD
-        _block_sync()
+        # a held unknown's column is the identity's (pivot 1, zeros below, right-hand side 0):
+        # its steps change nothing and are skipped (every thread alike)
+        if active[j] != 0:
+            if t == 0 and flag[None] == 1:
+                s = L[j, j]
+                if s <= 1e-30 or s != s:
+                    flag[None] = 0
+                else:
+                    L[j, j] = ti.sqrt(s)
+            _sync(BD)
+            if flag[None] == 1:
+                d = L[j, j]
+                i = j + 1 + t
+                while i < U:
+                    L[i, j] = L[i, j] / d
+                    i += BD
+            _sync(BD)
+            if flag[None] == 1:
+                n = U - j - 1
+                q = t
+                while q < n * n:
+                    i = j + 1 + q // n
+                    c = j + 1 + q % n
+                    if c <= i:
+                        L[i, c] = L[i, c] - L[i, j] * L[c, j]
+                    q += BD
+            _sync(BD)
     ok = flag[None]
     if ok == 1:
         for k in range(U):          # forward: L y = −g (column by column)
-            if t == 0:
-                delta[k] = delta[k] / L[k, k]
-            _block_sync()
-            yk = delta[k]
-            i = k + 1 + t
-            while i < U:
-                delta[i] = delta[i] - L[i, k] * yk
-                i += BD
-            _block_sync()
+            if active[k] != 0:
+                if t == 0:
+                    delta[k] = delta[k] / L[k, k]
+                _sync(BD)
+                yk = delta[k]
+                i = k + 1 + t
+                while i < U:
+                    delta[i] = delta[i] - L[i, k] * yk
+                    i += BD
+                _sync(BD)
         for kk in range(U):         # backward: Lᵀ δ = y
             k = U - 1 - kk
-            if t == 0:
-                delta[k] = delta[k] / L[k, k]
-            _block_sync()
-            xk = delta[k]
-            i = t
-            while i < k:
-                delta[i] = delta[i] - L[k, i] * xk
-                i += BD
-            _block_sync()
+            if active[k] != 0:
+                if t == 0:
+                    delta[k] = delta[k] / L[k, k]
+                _sync(BD)
+                xk = delta[k]
+                i = t
+                while i < k:
+                    delta[i] = delta[i] - L[k, i] * xk
+                    i += BD
+                _sync(BD)
     else:
         i2 = t
         while i2 < U:

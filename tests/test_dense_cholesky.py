@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from tifusion.solvers.dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works,
+from tifusion.solvers.dense_cholesky import (SOLVE_BLOCK, _block_solve_global, block_solve_available, block_solve_works,
                                              np_masked_cholesky_solve, packed_solve_sizes,
                                              ti_block_masked_cholesky_solve, ti_masked_cholesky_solve,
                                              ti_packed_cholesky_solve)
@@ -154,6 +154,25 @@ class _PackedRig(_Rig):
 @pytest.fixture(scope="module")
 def packed_rigs():
     return {n: _PackedRig(n) for n in (1, 7, 106)}
+
+
+@ti.data_oriented
+class _GlobalRig(_Rig):
+    """The one-block solve's global-memory path run by ONE thread (its barriers are no-ops), so
+    its column steps, the skipped held columns and both triangular solves are checked on any
+    backend."""
+
+    @ti.kernel
+    def solve(self, lam: ti.f64, floor: ti.f64, eps: ti.f64):
+        n = ti.static(self.n)
+        for t in range(1):
+            self.ok[None] = _block_solve_global(t, 1, self.A, self.g, self.active, self.L, self.delta, n, lam,
+                                                floor, eps, self.flag)
+
+
+@pytest.mark.parametrize("n", [1, 7, 40])
+def test_global_path_matches_numpy(n):
+    _check_against_numpy(_GlobalRig(n), n, seed=200 + n, factor=True)
 
 
 @pytest.mark.parametrize("n", [1, 7, 106])
