@@ -47,6 +47,21 @@ def test_lbs_matches_numpy_random_model(random_smpl, random_data):
         assert np.abs(out.normals[good] - ref["normals"][good]).max() <= 1e-3
 
 
+def test_host_joints_match_the_reference(random_smpl, random_data):
+    """``joints_np`` (the recorded joints: float64 numpy, no device) against the independent
+    float64 reference, and against the device pass; fewer betas than the model's are padded."""
+    rng = np.random.default_rng(12)
+    for trial in range(3):
+        betas, pose, trans = _random_params(random_smpl, rng)
+        if trial == 2:
+            betas = betas[:2]
+        ref = np_lbs(random_data, betas, pose, trans)["joints"]
+        got = random_smpl.joints_np(betas, pose, trans)
+        assert got.dtype == np.float64 and got.shape == (random_smpl.num_joints, 3)
+        assert np.abs(got - ref).max() <= 1e-10
+        assert np.abs(random_smpl.posed_joints(betas, pose, trans) - got).max() <= TOL_LBS
+
+
 def test_lbs_small_angles_and_zero_pose(random_smpl, random_data):
     rng = np.random.default_rng(5)
     for scale in (0.0, 1e-4, 1e-2, 0.04, 0.06):

@@ -286,7 +286,7 @@ class Reconstructor:
 
     def _record(self, frame, status, t_ms):
         b, p, tr = self.body_params
-        joints = self.model.posed_joints(b, p, tr)
+        joints = self.model.joints_np(b, p, tr)           # host float64: no device round trip
         self.body_records.append({"frame": int(getattr(frame, "index", len(self.body_records))),
                                   "status": status, "betas": np.array(b, np.float64),
                                   "pose": np.array(p, np.float64), "trans": np.array(tr, np.float64),

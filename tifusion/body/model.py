@@ -157,6 +157,37 @@ class SMPLModel:
         self.pose_fields(betas, pose, trans)
         return self.fields.joints.to_numpy()
 
+    def joints_np(self, betas=None, pose=None, trans=None) -> np.ndarray:
+        """The posed joints (K, 3) float64 metres, camera/model frame, by float64 numpy on the
+        host: the joint regression of the shaped template (regressed bases, cached) and the
+        kinematic chain, as ``forward`` computes them — no device work and no read."""
+        from scipy.spatial.transform import Rotation
+
+        betas, pose, trans = self._params(betas, pose, trans)
+        if getattr(self, "_joint_bases", None) is None:
+            d = self.data
+            n, b = d.v_template.shape[0], self.num_betas
+            jt = np.asarray(d.J_regressor @ d.v_template, np.float64)
+            js = np.asarray(d.J_regressor @ d.shapedirs.reshape(n, 3 * b), np.float64).reshape(-1, 3, b)
+            self._joint_bases = (jt, js)
+        jt, js = self._joint_bases
+        beta = np.zeros(self.num_betas)
+        beta[: betas.shape[0]] = betas
+        rest = jt + js @ beta
+        k = self.num_joints
+        rot = Rotation.from_rotvec(pose.reshape(k, 3)).as_matrix()
+        parents = self.parents
+        g_rot = np.empty((k, 3, 3))
+        pos = np.empty((k, 3))
+        for j in range(k):
+            p = int(parents[j])
+            if p < 0:
+                g_rot[j], pos[j] = rot[j], rest[j]
+            else:
+                g_rot[j] = g_rot[p] @ rot[j]
+                pos[j] = pos[p] + g_rot[p] @ (rest[j] - rest[p])
+        return pos + trans
+
     def jacobians(self, betas=None, pose=None, trans=None) -> dict:
         """Analytic Jacobians at (β, θ, trans), float32 numpy:
 
