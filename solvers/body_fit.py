@@ -265,6 +265,10 @@ class BodyFitResult:
     hypothesis: tuple
     residuals: dict
     points: int
+    #: ``track`` only: the worst seen keypoint's image distance from its joint of the result, in
+    #: metres at the person's depth (``BodyFitter.keypoint_error``; 0 without keypoints), and
+    #: the body fields are left posed at the result; None elsewhere.
+    keypoint_error: float | None = None
 
 
 def body25_mapping(model) -> tuple:
@@ -386,6 +390,9 @@ class BodyFitter:
         self.prior_mean[0] = 0.0
         self.rot_mean = ti.Vector.field(3, ti.f32, shape=k)
         self.rot_mean.from_numpy(self.prior_mean.astype(np.float32))
+        #: (K,) vec3 f32: a copy of ``prior_mean`` on the device (``rot_mean`` restored from it).
+        self.prior_mean_f = ti.Vector.field(3, ti.f32, shape=k)
+        self.prior_mean_f.from_numpy(self.prior_mean.astype(np.float32))
         self._w_rot = self.options.w_small_rotation
         #: (25,) i32: BODY_25 point → joint / template vertex (−1 none).
         self.kp_joint = ti.field(ti.i32, shape=25)
@@ -468,8 +475,11 @@ class BodyFitter:
         self._lane_sums = block_solve_available() if lane_sums is None else bool(lane_sums)
         self.accepted = ti.field(ti.i32, shape=())
         self._lane_e = ti.field(ti.f64, shape=_LANES)
-        #: (U + 2,) f64: x_cur, E, accepted steps — the one read per stage.
-        self.packed = ti.field(ti.f64, shape=U + 2)
+        #: (U + 3,) f64: x_cur, E, accepted steps (, ``track``: keypoint error px) — the one read
+        #: per stage.
+        self.packed = ti.field(ti.f64, shape=U + 3)
+        #: (2U + 3K + 75,) f64: ``track``'s one upload (x0, active, rot_mean, keypoints).
+        self.stage_in = ti.field(ti.f64, shape=2 * U + 3 * k + 75)
         # runtime scalars of the row kernel
         #: 0-D vec5 f32: (σ data, σ keypoints, keypoint scale s, keypoints on, occlusion margin m).
         self.scales = ti.Vector.field(5, ti.f32, shape=())
@@ -477,7 +487,19 @@ class BodyFitter:
         self._w_kp = self.options.w_keypoints
 
     # =========================================================================== host side
-    def prepare(self, frame, use_mask=None, keypoints=None) -> int:
+    @staticmethod
+    def _keypoint_array(keypoints) -> np.ndarray:
+        """(25, 3) float32 of BODY_25 (u, v, confidence), zeros for None; ValueError if malformed."""
+        if keypoints is None:
+            return np.zeros((25, 3), np.float32)
+        kp = np.asarray(keypoints, dtype=np.float64)
+        if kp.shape != (25, 3):
+            raise ValueError(f"keypoints: expected (25, 3) BODY_25 (u, v, confidence), got {kp.shape}")
+        if not np.all(np.isfinite(kp)):
+            raise ValueError("keypoints: holds NaN or infinite values")
+        return kp.astype(np.float32)
+
+    def prepare(self, frame, use_mask=None, keypoints=None, _uploaded: bool = False) -> int:
         """Person pixels and points of a preprocessed ``frame``; keypoints (25, 3) or None.
 
         ``use_mask``: True uses the frame's mask (its foreground), False segments, None reads
@@ -496,16 +518,9 @@ class BodyFitter:
         else:
             self.segmenter.segment(frame)
             self._kernel_copy_segmentation()
-        kp = np.zeros((25, 3), np.float32)
         self.has_keypoints = keypoints is not None
-        if keypoints is not None:
-            kp = np.asarray(keypoints, dtype=np.float64)
-            if kp.shape != (25, 3):
-                raise ValueError(f"keypoints: expected (25, 3) BODY_25 (u, v, confidence), got {kp.shape}")
-            if not np.all(np.isfinite(kp)):
-                raise ValueError("keypoints: holds NaN or infinite values")
-            kp = kp.astype(np.float32)
-        self.kp_obs.from_numpy(kp)
+        if not _uploaded:                      # (``track`` uploads them with its start)
+            self.kp_obs.from_numpy(self._keypoint_array(keypoints))
         self._kernel_keypoint_zmax(frame, int(keypoints is not None and o.w_keypoint_depth > 0),
                                    max(2, int(round(self.width / 160))), float(o.keypoint_min_confidence),
                                    float(o.keypoint_depth_margin))
@@ -797,21 +812,9 @@ class BodyFitter:
         ``rigid``: only the root rotation and translation move (their Jacobian columns are
         formed in the row kernel, no LBS Jacobian pass); ``keypoint_weight``: the keypoint
         term's weight in this stage (None: ``w_keypoints``); ``hold_shape``: β stays at x0's."""
-        K, B = self.K, self.B
         self._rigid = bool(rigid)
         self._w_kp = self.options.w_keypoints if keypoint_weight is None else float(keypoint_weight)
-        act = np.zeros(self.U, np.int32)
-        if rigid:
-            act[0:3] = 1
-            act[3 * K + B:] = 1
-        else:
-            act[:] = 1
-            locked = np.flatnonzero(self.prior["locked"])
-            for j in locked:
-                act[3 * j: 3 * j + 3] = 0
-            if hold_shape:
-                act[3 * K: 3 * K + B] = 0
-        self.active.from_numpy(act)
+        self.active.from_numpy(self._active_mask(rigid, hold_shape))
         if x0 is not None:
             self.x_cur.from_numpy(np.asarray(x0, np.float64))
         self._kernel_reset_lm(self.options.lm_lambda)
@@ -821,6 +824,21 @@ class BodyFitter:
             self.evaluate_current(float(sigmas[-1]) if len(sigmas) else self.options.sigma_end)
         out = self.packed_state()
         return out[: self.U].copy(), float(out[self.U]), int(out[self.U + 1])
+
+    def _active_mask(self, rigid: bool, hold_shape: bool) -> np.ndarray:
+        """(U,) i32: 1 for the unknowns a stage moves (``run_stage``'s ``rigid``, ``hold_shape``)."""
+        K, B = self.K, self.B
+        act = np.zeros(self.U, np.int32)
+        if rigid:
+            act[0:3] = 1
+            act[3 * K + B:] = 1
+        else:
+            act[:] = 1
+            for j in np.flatnonzero(self.prior["locked"]):
+                act[3 * j: 3 * j + 3] = 0
+            if hold_shape:
+                act[3 * K: 3 * K + B] = 0
+        return act
 
     def packed_state(self) -> np.ndarray:
         self._kernel_pack()
@@ -963,22 +981,37 @@ class BodyFitter:
                 raise ValueError(f"BodyFitter.track: {name} must be {self.U} finite values (θ, β, t)")
         x0 = self.predict(x0, before)
         n = int(o.track_iterations if iterations is None else iterations)
-        self.prepare(frame, use_mask=use_mask, keypoints=keypoints)
-        K = self.K
+        kp = self._keypoint_array(keypoints)
+        K, B = self.K, self.B
         mean = x0[: 3 * K].reshape(K, 3).copy()
         mean[0] = 0.0
-        self.rot_mean.from_numpy(mean.astype(np.float32))
+        # one upload (x0, active, the temporal rows' target, keypoints), then launches only
+        # until the one read of the result
+        self.stage_in.from_numpy(np.concatenate([x0, self._active_mask(False, not o.track_shape), mean.reshape(-1),
+                                                 kp.reshape(-1).astype(np.float64)]))
+        self._kernel_stage_in(self.options.lm_lambda)
         self._w_rot = o.w_track_temporal
+        self._rigid = False
+        self._w_kp = o.w_keypoints_fine
         try:
-            x, e, _ = self.run_stage(x0, n, self._sigmas(o.track_sigma_start, o.sigma_end, n),
-                                     keypoint_weight=o.w_keypoints_fine, hold_shape=not o.track_shape)
+            self.prepare(frame, use_mask=use_mask, keypoints=keypoints, _uploaded=True)
+            sig = self._sigmas(o.track_sigma_start, o.sigma_end, n)
+            for it in range(n):
+                self.iterate(float(sig[it]))
+            if n == 0:
+                self.evaluate_current(o.sigma_end)
+            self._kernel_finish(self.body, self._frame, float(o.keypoint_min_confidence))
+        except BaseException:
+            self._kernel_restore_rot_mean()
+            raise
         finally:
-            self.rot_mean.from_numpy(self.prior_mean.astype(np.float32))
             self._w_rot = o.w_small_rotation
-        K, B = self.K, self.B
+        out = self.packed.to_numpy()
+        x, e = out[: self.U].copy(), float(out[self.U])
+        kp_err = float(out[self.U + 2]) * self._kp_scale if self.has_keypoints else 0.0
         return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(),
-                             trans=x[3 * K + B:].copy(), residual=float(e), hypothesis=PREVIOUS,
-                             residuals={PREVIOUS: float(e)}, points=self.num_points)
+                             trans=x[3 * K + B:].copy(), residual=e, hypothesis=PREVIOUS,
+                             residuals={PREVIOUS: e}, points=self.num_points, keypoint_error=kp_err)
 
     def keypoint_error(self) -> float:
         """The largest image-plane distance between a seen keypoint of the last ``prepare`` and
@@ -1062,6 +1095,10 @@ class BodyFitter:
 
     @ti.kernel
     def _kernel_keypoint_error(self, body: ti.template(), frame: ti.template(), min_conf: ti.f32):
+        self._func_keypoint_error(body, frame, min_conf)
+
+    @ti.func
+    def _func_keypoint_error(self, body: ti.template(), frame: ti.template(), min_conf):
         intr = frame.intrinsics[None]
         self.kp_err[None] = 0.0
         for k in range(25):
@@ -1479,6 +1516,46 @@ class BodyFitter:
         self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,
                         c_shape, 0, ti.static(1 if rigid else 0), 1, c_kpd, sc)
         self._func_accept()
+
+    @ti.kernel
+    def _kernel_stage_in(self, lam: ti.f64):
+        """Unpack ``stage_in`` (x0, active, the temporal rows' target, keypoints: ``track``'s one
+        upload) and reset the LM state."""
+        U = ti.static(self.U)
+        K = ti.static(self.K)
+        for i in range(U):
+            self.x_cur[i] = self.stage_in[i]
+            self.active[i] = ti.cast(self.stage_in[U + i], ti.i32)
+        for j in range(K):
+            o = 2 * U + 3 * j
+            self.rot_mean[j] = ti.Vector([self.stage_in[o], self.stage_in[o + 1], self.stage_in[o + 2]], dt=ti.f32)
+        for k in range(25):
+            o = 2 * U + 3 * K + 3 * k
+            self.kp_obs[k] = ti.Vector([self.stage_in[o], self.stage_in[o + 1], self.stage_in[o + 2]], dt=ti.f32)
+        for _ in range(1):
+            self.lam[None] = lam
+            self.accepted[None] = 0
+            self.e_cur[None] = 1e30
+
+    @ti.kernel
+    def _kernel_restore_rot_mean(self):
+        for j in range(self.K):
+            self.rot_mean[j] = self.prior_mean_f[j]
+
+    @ti.kernel
+    def _kernel_finish(self, body: ti.template(), frame: ti.template(), min_conf: ti.f32):
+        """``track``'s end in one launch: the body posed at x_cur, the keypoint error there, the
+        small-rotation rows' own target back, and the packed result (x, E, steps, error px)."""
+        ti_pose_from_vector(body, self.x_cur, False)
+        self._func_keypoint_error(body, frame, min_conf)
+        for j in range(self.K):
+            self.rot_mean[j] = self.prior_mean_f[j]
+        for i in range(self.U):
+            self.packed[i] = self.x_cur[i]
+        for _ in range(1):
+            self.packed[self.U] = self.e_cur[None]
+            self.packed[self.U + 1] = ti.cast(self.accepted[None], ti.f64)
+            self.packed[self.U + 2] = ti.cast(self.kp_err[None], ti.f64)
 
     @ti.kernel
     def _kernel_reset_lm(self, lam: ti.f64):

@@ -358,10 +358,15 @@ class Reconstructor:
                 return STATUS_SKIPPED
             self._lap(info, "body_track")
             self.last_body_residual = res.residual
-            posed = kp is not None and mode != "joint"
-            if posed:
-                self.model.pose_fields(res.betas, res.pose, res.trans)
-                kp_err = self._fitter.keypoint_error()
+            # "track" leaves the body fields posed at its result and measured the keypoint error
+            posed = res.keypoint_error is not None
+            if kp is not None and mode != "joint":
+                if posed:
+                    kp_err = res.keypoint_error
+                else:
+                    self.model.pose_fields(res.betas, res.pose, res.trans)
+                    posed = True
+                    kp_err = self._fitter.keypoint_error()
                 self.last_keypoint_error = kp_err
                 if self._kp_quiet > 0:
                     self._kp_quiet -= 1
@@ -380,7 +385,7 @@ class Reconstructor:
             self._residuals.append(res.residual)
             self._x_before = self._x(self.body_params)
             b, p, tr = res.betas, res.pose, res.trans
-            if not posed:                          # (the keypoint check posed them already)
+            if not posed:                          # (the tracker or the keypoint check posed them)
                 self.model.pose_fields(b, p, tr)
             self._lap(info, "body_check")
         if mode in ("refine", "track+refine"):
