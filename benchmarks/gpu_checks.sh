@@ -36,6 +36,8 @@ if want micro; then
 step "the dense Cholesky's paths and block sizes (U = 106): µs per solve, error against numpy"
 timeout $(lim 90) python3 -P benchmarks/micro_cholesky.py > "$OUT/micro_cholesky.txt" 2>&1
 grep -E "^\||^dense" "$OUT/micro_cholesky.txt"
+timeout $(lim 60) python3 -P benchmarks/micro_normal_equations.py > "$OUT/micro_normal_equations.txt" 2>&1
+grep -E "^\||^normal" "$OUT/micro_normal_equations.txt"
 fi
 
 step "generate the 640x480 wave sequence (40 frames, clothing, object, noise)"
