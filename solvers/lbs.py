@@ -187,12 +187,13 @@ def lbs_jacobian(body) -> None:
 def _func_params_from_vector(body: ti.template(), x: ti.template()):
     K = ti.static(body.num_joints)
     B = ti.static(body.num_betas)
-    for j in range(K):
-        body.pose[j] = ti.Vector([x[3 * j], x[3 * j + 1], x[3 * j + 2]], dt=ti.f32)
-    for b in range(B):
-        body.betas[b] = ti.cast(x[3 * K + b], ti.f32)
-    for _ in range(1):
-        body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
+    for i in range(K + B + 1):          # one task: joints, then betas, then the translation
+        if i < K:
+            body.pose[i] = ti.Vector([x[3 * i], x[3 * i + 1], x[3 * i + 2]], dt=ti.f32)
+        elif i < K + B:
+            body.betas[i - K] = ti.cast(x[3 * K + i - K], ti.f32)
+        else:
+            body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
 
 
 @ti.kernel
