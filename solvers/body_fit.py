@@ -111,8 +111,14 @@ POSES = {
 RELAXED_POSE = "down"
 
 #: row lanes of the normal equations' partial sums.
-NE_LANES = 32
+#: threads per normal-matrix entry on a GPU (``ti_lane_partial_sums``): 128 took 91 µs an
+#: evaluation at the fit's size (U = 106, 37 held, 5600 rows) against 164 µs at 32 (H200,
+#: 2026-12-23, ``benchmarks/micro_normal_equations.py``).
+NE_LANES = 128
 _LANES = 256
+#: The person points' candidate strides: ``data_stride_px`` plus these (one pass counts the
+#: points of every candidate; the smallest whose points fit ``max_points`` is used).
+STRIDE_STEPS = (0, 1, 2, 3, 4, 5, 6, 7, 9, 11, 15, 19, 23, 31, 47, 63)
 _MIN_Z = 0.05          # metres: body points nearer the camera plane are not projected
 
 
@@ -165,7 +171,8 @@ class BodyFitOptions:
     data_stride_px: int = 1
     """Person pixels are sampled every this many pixels per axis."""
     max_points: int = 4000
-    """Person points used at most: the stride grows until they fit."""
+    """Person points used at most: the smallest stride (``data_stride_px`` + ``STRIDE_STEPS``)
+    whose points fit is used (at the largest, rows past the cap are left out)."""
     body_sample_spacing: float = 0.03
     """Voxel size of the body → data vertex subsample, metres."""
     min_points: int = 50
@@ -413,12 +420,20 @@ class BodyFitter:
         #: (P_cap,) vec3 f32 person points, camera frame, metres; 0-D i32 count.
         self.points = ti.Vector.field(3, ti.f32, shape=self.P_cap)
         self.n_points = ti.field(ti.i32, shape=())
-        #: (H,) i32 per-row point counts and offsets of the compaction.
-        self.row_count = ti.field(ti.i32, shape=self.height)
+        #: (S, H) i32 per-candidate-stride, per-row point counts; (S,) totals; (H,) offsets of
+        #: the compaction at the chosen stride; (S,) the candidates' steps; 0-D the stride used.
+        ns = len(STRIDE_STEPS)
+        self.stride_count = ti.field(ti.i32, shape=(ns, self.height))
+        self.stride_total = ti.field(ti.i32, shape=ns)
         self.row_offset = ti.field(ti.i32, shape=self.height)
-        #: 0-D vec5 f32: (centroid xyz metres, count kept, person pixels at the stride) — one read.
-        self.stats = ti.Vector.field(5, ti.f32, shape=())
-        self._stride = int(self.options.data_stride_px)     # the last frame's stride
+        self.stride_steps = ti.field(ti.i32, shape=ns)
+        self.stride_steps.from_numpy(np.asarray(STRIDE_STEPS, np.int32))
+        self.stride_used = ti.field(ti.i32, shape=())
+        #: 0-D vec6 f32: (centroid xyz metres, count kept, person pixels at the stride, stride).
+        self.stats = ti.Vector.field(6, ti.f32, shape=())
+        #: the last ``prepare`` left its statistics on the device unread (``track`` on a GPU
+        #: reads them with its result).
+        self._stats_pending = False
         self._lane_v = ti.Vector.field(4, ti.f64, shape=_LANES)
         #: (25,) vec3 f32 observed keypoints (u, v pixels, confidence).
         self.kp_obs = ti.Vector.field(3, ti.f32, shape=25)
@@ -475,9 +490,9 @@ class BodyFitter:
         self._lane_sums = block_solve_available() if lane_sums is None else bool(lane_sums)
         self.accepted = ti.field(ti.i32, shape=())
         self._lane_e = ti.field(ti.f64, shape=_LANES)
-        #: (U + 3,) f64: x_cur, E, accepted steps (, ``track``: keypoint error px) — the one read
-        #: per stage.
-        self.packed = ti.field(ti.f64, shape=U + 3)
+        #: (U + 9,) f64: x_cur, E, accepted steps (, ``track``: keypoint error px, ``stats``) —
+        #: the one read per stage.
+        self.packed = ti.field(ti.f64, shape=U + 9)
         #: (2U + 3K + 75,) f64: ``track``'s one upload (x0, active, rot_mean, keypoints).
         self.stage_in = ti.field(ti.f64, shape=2 * U + 3 * k + 75)
         # runtime scalars of the row kernel
@@ -499,7 +514,7 @@ class BodyFitter:
             raise ValueError("keypoints: holds NaN or infinite values")
         return kp.astype(np.float32)
 
-    def prepare(self, frame, use_mask=None, keypoints=None, _uploaded: bool = False) -> int:
+    def prepare(self, frame, use_mask=None, keypoints=None, _uploaded: bool = False, _defer: bool = False):
         """Person pixels and points of a preprocessed ``frame``; keypoints (25, 3) or None.
 
         ``use_mask``: True uses the frame's mask (its foreground), False segments, None reads
@@ -524,28 +539,22 @@ class BodyFitter:
         self._kernel_keypoint_zmax(frame, int(keypoints is not None and o.w_keypoint_depth > 0),
                                    max(2, int(round(self.width / 160))), float(o.keypoint_min_confidence),
                                    float(o.keypoint_depth_margin))
-        # The smallest stride (from data_stride_px up) whose points fit P_cap, searched from
-        # the last frame's: up while they do not fit, down while the next smaller one may.
-        s0 = int(o.data_stride_px)
-        stride = max(self._stride, s0)
-        tried = {}
-        while True:
-            self._kernel_collect(frame, stride)
-            st = self.stats.to_numpy()
-            n = int(round(float(st[4])))
-            tried[stride] = n
-            if n > self.P_cap:
-                stride += 1
-                continue
-            down = stride - 1
-            if down >= s0 and down not in tried and n * (stride / down) ** 2 <= 1.3 * self.P_cap:
-                stride = down
-                continue
-            if down >= s0 and tried.get(down, self.P_cap + 1) <= self.P_cap:
-                stride = down            # happens only for non-monotone counts: take the smaller one
-                continue
-            break
-        self._stride = stride
+        # the smallest candidate stride whose points fit P_cap, chosen on the device
+        self._kernel_collect(frame, int(o.data_stride_px))
+        self._frame = frame
+        if _defer:
+            self._stats_pending = True
+            self.num_points = None
+            return None
+        return self._take_stats(self.stats.to_numpy(), frame)
+
+    def _take_stats(self, st, frame) -> int:
+        """Check and keep the person points' statistics (``stats``, read): ValueError naming the
+        frame when there are fewer than ``min_points`` or they hold NaN."""
+        o = self.options
+        self._stats_pending = False
+        n = min(int(round(float(st[4]))), self.P_cap)
+        self.stride = int(round(float(st[5])))
         if n < o.min_points:
             raise ValueError(f"frame: only {n} person points (need {o.min_points}): no person in the "
                              "depth frame, or the mask / segmentation is empty")
@@ -872,24 +881,33 @@ class BodyFitter:
 
     def evaluate_current(self, sigma):
         """E(x_cur) at σ into e_cur (rows and the full Jacobian at x_cur left in the scratch)."""
+        if self._stats_pending:
+            self._take_stats(self.stats.to_numpy(), self._frame)
         self._rigid = False
         self._set_scales(sigma)
         self._eval(self.x_cur, True, 0)
 
+    def _fused_ok(self) -> bool:
+        """The LM iteration runs as one launch: ``fused`` on, the exhaustive scan chosen and its
+        self-check passed."""
+        return self.fused and self.exhaustive_nearest and self.nearest.works()
+
     def iterate(self, sigma):
         """One LM iteration at robust scale σ (metres); launches only (one, with ``fused`` and
         the exhaustive nearest scan: ``_kernel_iterate``)."""
-        if self.fused and self.exhaustive_nearest and self.nearest.works():
+        if self._fused_ok():
             if self.block_solve and not block_solve_works(self.U):
                 self.block_solve = False
             o = self.options
-            self._kernel_iterate(self.body, self._frame, bool(self._rigid), self.num_points, self.model.num_vertices,
-                                 o.w_data_to_body / max(self.num_points, 1), o.w_body_to_data / self.V,
+            self._kernel_iterate(self.body, self._frame, bool(self._rigid), self.model.num_vertices,
+                                 o.w_data_to_body, o.w_body_to_data / self.V,
                                  self._w_kp / 25.0, o.keypoint_min_confidence, o.w_joint_limit, self._w_rot,
-                                 o.w_shape, o.w_keypoint_depth, float(sigma), o.keypoint_sigma_px * self._kp_scale,
-                                 self._kp_scale, 1.0 if self.has_keypoints else 0.0,
+                                 o.w_shape, o.w_keypoint_depth, float(sigma), o.keypoint_sigma_px,
+                                 1.0 if self.has_keypoints else 0.0,
                                  o.occlusion_margin if o.occlusion_margin > 0 else 1e9)
             return
+        if self._stats_pending:
+            self._take_stats(self.stats.to_numpy(), self._frame)
         self._set_scales(sigma)
         self._eval(self.x_cur, True, 0)
         self._kernel_normal_equations(self.num_points)
@@ -993,8 +1011,9 @@ class BodyFitter:
         self._w_rot = o.w_track_temporal
         self._rigid = False
         self._w_kp = o.w_keypoints_fine
+        defer = self._fused_ok()                  # the point statistics come with the result
         try:
-            self.prepare(frame, use_mask=use_mask, keypoints=keypoints, _uploaded=True)
+            self.prepare(frame, use_mask=use_mask, keypoints=keypoints, _uploaded=True, _defer=defer)
             sig = self._sigmas(o.track_sigma_start, o.sigma_end, n)
             for it in range(n):
                 self.iterate(float(sig[it]))
@@ -1007,6 +1026,13 @@ class BodyFitter:
         finally:
             self._w_rot = o.w_small_rotation
         out = self.packed.to_numpy()
+        if self._stats_pending:
+            try:
+                self._take_stats(out[self.U + 3: self.U + 9], frame)
+            except ValueError:                    # no person: the body fields back at `previous`
+                self.x_cur.from_numpy(np.asarray(previous, np.float64).reshape(-1))
+                pose_from_vector(self.body, self.x_cur)
+                raise
         x, e = out[: self.U].copy(), float(out[self.U])
         kp_err = float(out[self.U + 2]) * self._kp_scale if self.has_keypoints else 0.0
         return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(),
@@ -1121,26 +1147,41 @@ class BodyFitter:
             self.person[i, j] = self.segmenter.person[i, j]
 
     @ti.kernel
-    def _kernel_collect(self, frame: ti.template(), stride: ti.i32):
+    def _kernel_collect(self, frame: ti.template(), s0: ti.i32):
+        """The person points at the smallest candidate stride (s0 + ``STRIDE_STEPS``) whose count
+        fits P_cap (else the largest), compacted in row order, and their statistics."""
         H, W = self.height, self.width
-        for i in range(H):
+        NS = ti.static(len(STRIDE_STEPS))
+        for k in range(NS):
+            self.stride_total[k] = 0
+        for k, i in ti.ndrange(NS, H):
+            st = s0 + self.stride_steps[k]
             c = 0
-            if i % stride == 0:
-                for j in range(W):
-                    if j % stride == 0 and self.person[i, j] != 0:
+            if i % st == 0:
+                for jj in range((W + st - 1) // st):
+                    if self.person[i, jj * st] != 0:
                         c += 1
-            self.row_count[i] = c
+            self.stride_count[k, i] = c
+            ti.atomic_add(self.stride_total[k], c)
         for _ in range(1):
+            pick = NS - 1
+            for kk in range(NS):               # descending: ends at the smallest that fits
+                k = NS - 1 - kk
+                if self.stride_total[k] <= self.P_cap:
+                    pick = k
+            self.stride_used[None] = s0 + self.stride_steps[pick]
             acc = 0
             for i in range(H):
                 self.row_offset[i] = acc
-                acc += self.row_count[i]
+                acc += self.stride_count[pick, i]
             self.n_points[None] = acc
         for i in range(H):
+            stride = self.stride_used[None]
             if i % stride == 0:
                 o = self.row_offset[i]
-                for j in range(W):
-                    if j % stride == 0 and self.person[i, j] != 0:
+                for jj in range((W + stride - 1) // stride):
+                    j = jj * stride
+                    if self.person[i, j] != 0:
                         if o < self.P_cap:
                             self.points[o] = frame.vertex[i, j]
                         o += 1
@@ -1157,7 +1198,8 @@ class BodyFitter:
                 acc += self._lane_v[lane]
             m = ti.max(acc[3], 1.0)
             self.stats[None] = ti.Vector([acc[0] / m, acc[1] / m, acc[2] / m, acc[3],
-                                          ti.cast(self.n_points[None], ti.f64)], dt=ti.f32)
+                                          ti.cast(self.n_points[None], ti.f64),
+                                          ti.cast(self.stride_used[None], ti.f64)], dt=ti.f32)
 
     @ti.func
     def _func_gm(self, r, sigma):
@@ -1493,15 +1535,21 @@ class BodyFitter:
                 self.lam[None] = ti.min(self.lam[None] * 4.0, 1e9)
 
     @ti.kernel
-    def _kernel_iterate(self, body: ti.template(), frame: ti.template(), rigid: ti.template(), n_pts: ti.i32,
-                        n_vertices: ti.i32, c_d2b: ti.f32, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32,
+    def _kernel_iterate(self, body: ti.template(), frame: ti.template(), rigid: ti.template(),
+                        n_vertices: ti.i32, w_d2b: ti.f64, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32,
                         c_lim: ti.f32, c_small: ti.f32, c_shape: ti.f32, c_kpd: ti.f32, sigma: ti.f32,
-                        kp_sigma: ti.f32, kp_scale: ti.f32, kp_on: ti.f32, occlusion: ti.f32):
+                        kp_sigma_px: ti.f64, kp_on: ti.f32, occlusion: ti.f32):
         """One LM iteration in one launch (``iterate`` with the exhaustive nearest scan): the body
         at x_cur with its Jacobians, nearest vertices, rows, normal equations, the damped solve
         into x_trial, the body at x_trial, its rows, and the step's acceptance — each stage the
-        same code as the separate kernels', as this kernel's tasks."""
-        sc = ti.Vector([sigma, kp_sigma, kp_scale, kp_on, occlusion])
+        same code as the separate kernels', as this kernel's tasks. The point count and the
+        keypoint scale (mean depth / f) come from ``prepare``'s fields, not the host."""
+        # (in float64, then rounded, as the host computes them for the separate kernels)
+        n_pts = ti.min(self.n_points[None], self.P_cap)
+        c_d2b = ti.cast(w_d2b / ti.max(ti.cast(n_pts, ti.f64), 1.0), ti.f32)
+        kp_scale64 = ti.cast(self.stats[None][2], ti.f64) / ti.cast(frame.intrinsics[None][0], ti.f64)
+        sc = ti.Vector([sigma, ti.cast(kp_sigma_px * kp_scale64, ti.f32), ti.cast(kp_scale64, ti.f32), kp_on,
+                        occlusion])
         ti_pose_from_vector(body, self.x_cur, ti.static(not rigid))
         self.nearest.func_query(body.vertices, n_vertices, self.points, n_pts, self.knn_out.indices)
         self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,
@@ -1556,6 +1604,9 @@ class BodyFitter:
             self.packed[self.U] = self.e_cur[None]
             self.packed[self.U + 1] = ti.cast(self.accepted[None], ti.f64)
             self.packed[self.U + 2] = ti.cast(self.kp_err[None], ti.f64)
+            st = self.stats[None]
+            for c in ti.static(range(6)):
+                self.packed[self.U + 3 + c] = ti.cast(st[c], ti.f64)
 
     @ti.kernel
     def _kernel_reset_lm(self, lam: ti.f64):

@@ -18,15 +18,17 @@ import numpy as np
 import taichi as ti
 from taichi.lang import impl as _ti_impl
 
-#: threads of the block that runs ``ti_block_masked_cholesky_solve``.
-SOLVE_BLOCK = 128
+#: threads of the block that runs ``ti_block_masked_cholesky_solve``: 512 took 216 µs a solve
+#: at the tracking's size (U = 106, 37 held) against 276 µs at 256 and 408 µs at 128 (H200,
+#: 2026-12-23, ``benchmarks/micro_cholesky.py``).
+SOLVE_BLOCK = 512
 
 #: the most unknowns ``ti_block_masked_cholesky_solve`` factors in shared memory (the packed
 #: bordered triangle plus the step, (U+1)(U+2)/2 + U float64 values, must stay under the 48 KiB
 #: of static shared memory a CUDA block may have: U ≤ 108; U = 106, the built-in body's fit,
-#: takes 46.0 KiB). 0 for now: the shared path is not yet timed on a GPU (an earlier shared-memory
-#: version with three barriers a column took 0.60 ms a solve against the global path's 0.51 ms
-#: on an H200, 2026-12-20); ``benchmarks/micro_cholesky.py`` times both. A benchmark may set it
+#: takes 46.0 KiB). 0: the global path is the faster one at the tracking's held pattern (H200,
+#: 2026-12-23, ``benchmarks/micro_cholesky.py``, 512 threads: shared 252 µs, global 216 µs; with
+#: nothing held 226 against 273 µs). A benchmark may set it
 #: by the environment variable ``TIFUSION_SHARED_CHOLESKY`` (read at import; at most 108).
 SHARED_MAX_UNKNOWNS = min(int(os.environ.get("TIFUSION_SHARED_CHOLESKY", "0") or 0), 108)
 

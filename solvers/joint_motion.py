@@ -55,9 +55,12 @@ import taichi as ti
 from tifusion.fields.graph import NODE_NEIGHBOURS
 
 from .body_binding import ti_skin_weight_distance2
-from .dense_cholesky import (SOLVE_BLOCK, _block_sync, block_solve_available, block_solve_works,
+from .dense_cholesky import (_block_sync, block_solve_available, block_solve_works,
                              ti_block_masked_cholesky_solve, ti_masked_cholesky_solve)
 from .dualquat import ti_dq_transform_point, ti_twist_point_jacobian
+
+#: threads of the one-block kernels of the coupling (the pose block's factor and solves).
+COUPLING_BLOCK = 128
 
 #: ``history`` columns: E_bind (m², without λ), E_body (the fitter's objective at σ, without λ).
 _HIST_BIND = 0
@@ -473,7 +476,7 @@ class BodyCoupling:
     def _kernel_factor_block(self, mu: ti.f64, floor: ti.f64):
         """``_kernel_factor`` by one CUDA thread block (the forward solve column by column)."""
         U = ti.static(self.U)
-        BD = ti.static(SOLVE_BLOCK)
+        BD = ti.static(COUPLING_BLOCK)
         ti.loop_config(block_dim=BD)
         for t in range(BD):
             ok = ti_block_masked_cholesky_solve(t, BD, self.C, self.gb, self.fitter.active, self.L,
@@ -577,7 +580,7 @@ class BodyCoupling:
     def _kernel_update_block(self):
         """``_kernel_update`` by one CUDA thread block (the backward solve column by column)."""
         U = ti.static(self.U)
-        BD = ti.static(SOLVE_BLOCK)
+        BD = ti.static(COUPLING_BLOCK)
         base = self.graph.count[None]
         ti.loop_config(block_dim=BD)
         for t in range(BD):

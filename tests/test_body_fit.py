@@ -572,6 +572,34 @@ def test_track_follows_the_motion_from_the_last_frame(waving, fitter, model):
         assert err[hand] <= TRACK_HAND_GAIN * held[hand], (t, err[hand], held[hand])
 
 
+def test_track_on_the_gpu_path(waving, fitter, model):
+    """``track`` as it runs on a GPU (the exhaustive nearest scan, one launch per LM iteration,
+    the point statistics read with the result), run here: the CPU path's result; an empty frame
+    is refused after the solve with the body fields posed back at the start."""
+    seq, gt = waving
+    K, B = fitter.K, fitter.B
+    x = _x_of(fitter, gt, 0)
+    f1 = _frame(seq, seq[1], with_mask=True)
+    ref = fitter.track(f1, x, keypoints=seq[1].keypoints)
+    was = fitter.exhaustive_nearest, fitter.fused
+    try:
+        fitter.exhaustive_nearest, fitter.fused = True, True
+        got = fitter.track(f1, x, keypoints=seq[1].keypoints)
+        assert not fitter._stats_pending and got.points == ref.points > 200
+        np.testing.assert_allclose(np.r_[got.pose, got.trans], np.r_[ref.pose, ref.trans], rtol=0, atol=1e-3)
+        assert abs(got.keypoint_error - ref.keypoint_error) <= 1e-3 and got.keypoint_error > 0.0
+        empty = Frame(H, W, seq.intrinsics)
+        empty.upload(np.zeros((H, W), np.float32))
+        preprocess(empty, PRE)
+        with pytest.raises(ValueError, match="person points"):
+            fitter.track(empty, x, use_mask=False)
+        joints = fitter.body.joints.to_numpy()
+    finally:
+        fitter.exhaustive_nearest, fitter.fused = was
+    np.testing.assert_allclose(joints, model.forward(x[3 * K: 3 * K + B], x[: 3 * K], x[3 * K + B:]).joints,
+                               rtol=0, atol=TOL_F32)
+
+
 def test_track_checks_its_start(waving, fitter):
     seq, gt = waving
     f = _frame(seq, seq[1], with_mask=True)
