@@ -312,6 +312,8 @@ def test_one_open_renderer_survives_reset_and_leaves_no_files(tmp_path, taichi_r
     """In a child process: a second renderer is refused while one is open; the open one refuses
     to draw after ti.reset and closes cleanly then; a new one draws and is destroyed at exit;
     the process exits 0 and GGUI's imgui.ini never lands in the working directory."""
+    if not render.vulkan_available():
+        pytest.skip("no Vulkan device: GGUI cannot render (apt-get install mesa-vulkan-drivers libvulkan1)")
     script = textwrap.dedent(f"""
         import numpy as np, taichi as ti, tifusion
         from tifusion import render
