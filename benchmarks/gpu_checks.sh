@@ -72,7 +72,7 @@ grep -v -E "$F" "$OUT/bench_pipeline_shared.txt" | tail -14
 fi
 
 if want memory; then
-step "where the GPU memory goes (0.2 GB pool; module loading lazy, then eager)"
+step "where the GPU memory goes (0.35 GB pool; module loading lazy, then eager)"
 CUDA_MODULE_LOADING=LAZY timeout $(lim 80) python3 benchmarks/probe_gpu_memory.py --seq "$SEQ" \
   > "$OUT/memory_lazy.txt" 2>&1
 grep -E "^\||^CUDA" "$OUT/memory_lazy.txt"

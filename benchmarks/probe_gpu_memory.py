@@ -1,6 +1,6 @@
 """Where the process's GPU memory goes: nvidia-smi's figure for this process at each stage.
 
-    python benchmarks/probe_gpu_memory.py --seq SEQ [--device-memory-gb 0.2] [--frames 6]
+    python benchmarks/probe_gpu_memory.py --seq SEQ [--device-memory-gb 0.35] [--frames 6]
 
 Stages: after ``ti.init`` and one trivial kernel (the CUDA context, Taichi's runtime and its
 memory pool), after the ``Reconstructor`` is built (its fields), after the first frame (the
@@ -23,7 +23,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seq", required=True)
     ap.add_argument("--frames", type=int, default=6)
-    ap.add_argument("--device-memory-gb", type=float, default=0.2)
+    ap.add_argument("--device-memory-gb", type=float, default=0.35)   # 0.2 GB: too small (device assert)
     ap.add_argument("--body-mode", default="track")
     args = ap.parse_args(argv)
 
