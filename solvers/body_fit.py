@@ -1581,14 +1581,16 @@ class BodyFitter:
             o = 2 * U + 3 * K + 3 * k
             self.kp_obs[k] = ti.Vector([self.stage_in[o], self.stage_in[o + 1], self.stage_in[o + 2]], dt=ti.f32)
         for _ in range(1):
-            self.lam[None] = lam
-            self.accepted[None] = 0
-            self.e_cur[None] = 1e30
+            self._func_reset_lm(lam)
+
+    @ti.func
+    def _func_restore_rot_mean(self):
+        for j in range(self.K):
+            self.rot_mean[j] = self.prior_mean_f[j]
 
     @ti.kernel
     def _kernel_restore_rot_mean(self):
-        for j in range(self.K):
-            self.rot_mean[j] = self.prior_mean_f[j]
+        self._func_restore_rot_mean()
 
     @ti.kernel
     def _kernel_finish(self, body: ti.template(), frame: ti.template(), min_conf: ti.f32):
@@ -1596,27 +1598,33 @@ class BodyFitter:
         small-rotation rows' own target back, and the packed result (x, E, steps, error px)."""
         ti_pose_from_vector(body, self.x_cur, False)
         self._func_keypoint_error(body, frame, min_conf)
-        for j in range(self.K):
-            self.rot_mean[j] = self.prior_mean_f[j]
-        for i in range(self.U):
-            self.packed[i] = self.x_cur[i]
+        self._func_restore_rot_mean()
+        self._func_pack()
         for _ in range(1):
-            self.packed[self.U] = self.e_cur[None]
-            self.packed[self.U + 1] = ti.cast(self.accepted[None], ti.f64)
             self.packed[self.U + 2] = ti.cast(self.kp_err[None], ti.f64)
             st = self.stats[None]
             for c in ti.static(range(6)):
                 self.packed[self.U + 3 + c] = ti.cast(st[c], ti.f64)
 
-    @ti.kernel
-    def _kernel_reset_lm(self, lam: ti.f64):
+    @ti.func
+    def _func_reset_lm(self, lam):
         self.lam[None] = lam
         self.accepted[None] = 0
         self.e_cur[None] = 1e30
 
     @ti.kernel
-    def _kernel_pack(self):
+    def _kernel_reset_lm(self, lam: ti.f64):
+        self._func_reset_lm(lam)
+
+    @ti.func
+    def _func_pack(self):
+        """x_cur, E and the accepted steps into ``packed`` (two top-level loops)."""
         for i in range(self.U):
             self.packed[i] = self.x_cur[i]
-        self.packed[self.U] = self.e_cur[None]
-        self.packed[self.U + 1] = ti.cast(self.accepted[None], ti.f64)
+        for _ in range(1):
+            self.packed[self.U] = self.e_cur[None]
+            self.packed[self.U + 1] = ti.cast(self.accepted[None], ti.f64)
+
+    @ti.kernel
+    def _kernel_pack(self):
+        self._func_pack()
