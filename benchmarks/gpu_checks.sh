@@ -26,8 +26,8 @@ step "one-block Cholesky (shared and global memory paths) and the exhaustive nea
 timeout $(lim 150) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda tests/test_dense_cholesky.py \
   tests/test_knn.py tests/test_body_fit.py -k "block or nearest or fused" > "$OUT/tests_kernels.txt" 2>&1
 tail -3 "$OUT/tests_kernels.txt"
-step "the same Cholesky tests with the shared-memory path on (TIFUSION_SHARED_CHOLESKY=108)"
-TIFUSION_SHARED_CHOLESKY=108 timeout $(lim 90) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
+step "the same Cholesky tests with the shared-memory path off (TIFUSION_SHARED_CHOLESKY=0: the global path)"
+TIFUSION_SHARED_CHOLESKY=0 timeout $(lim 90) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
   tests/test_dense_cholesky.py > "$OUT/tests_cholesky_shared.txt" 2>&1
 tail -3 "$OUT/tests_cholesky_shared.txt"
 fi
@@ -36,7 +36,7 @@ if want micro; then
 step "the dense Cholesky's paths and block sizes (U = 106): µs per solve, error against numpy"
 timeout $(lim 90) python3 -P benchmarks/micro_cholesky.py > "$OUT/micro_cholesky.txt" 2>&1
 grep -E "^\||^dense" "$OUT/micro_cholesky.txt"
-timeout $(lim 60) python3 -P benchmarks/micro_normal_equations.py > "$OUT/micro_normal_equations.txt" 2>&1
+want micro_ne && timeout $(lim 60) python3 -P benchmarks/micro_normal_equations.py > "$OUT/micro_normal_equations.txt" 2>&1
 grep -E "^\||^normal" "$OUT/micro_normal_equations.txt"
 fi
 
@@ -65,8 +65,8 @@ grep -v -E "$F" "$OUT/bench_pipeline_unfused.txt" | tail -14
 fi
 
 if want shared; then
-step "the same with the one-block Cholesky in shared memory (TIFUSION_SHARED_CHOLESKY=108)"
-TIFUSION_SHARED_CHOLESKY=108 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
+step "the same with the one-block Cholesky in global memory (TIFUSION_SHARED_CHOLESKY=0, the baseline)"
+TIFUSION_SHARED_CHOLESKY=0 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
   --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_shared.json" > "$OUT/bench_pipeline_shared.txt" 2>&1
 grep -v -E "$F" "$OUT/bench_pipeline_shared.txt" | tail -14
 fi

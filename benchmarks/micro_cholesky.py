@@ -1,5 +1,5 @@
 """Device time of the body solvers' damped dense Cholesky solve at the built-in body's size
-(U = 106): the one-block solve's global-memory path and its packed shared-memory path, each at
+(U = 106): the one-block solve's global-memory path and its compact shared-memory path, each at
 several block sizes, against numpy. Prints µs per solve (kernel profiler) and the relative error.
 
     python benchmarks/micro_cholesky.py [U]

@@ -462,13 +462,23 @@ class BodyFitter:
         self.x_cur = ti.field(ti.f64, shape=U)
         self.x_trial = ti.field(ti.f64, shape=U)
         self.active = ti.field(ti.i32, shape=U)
-        #: (R,) f32 residuals (metres or radians), row weights c·ω, row energies c·ρ.
-        self.res = ti.field(ti.f32, shape=R)
-        self.wgt = ti.field(ti.f32, shape=R)
-        self.row_e = ti.field(ti.f32, shape=R)
-        #: (U, R) f32: dense Jacobian rows, unknown-major (a thread of the normal equations reads
-        #: two contiguous unknown rows).
-        self.jac = ti.field(ti.f32, shape=(U, R))
+        # The rows live in two buffers, b = 0, 1: the current point's (``cur``) and the trial's.
+        # The trial is evaluated with its Jacobian, so an accepted step only swaps the buffers
+        # and a rejected one keeps the current rows: an LM iteration evaluates the body once.
+        #: (2R,) f32 residuals (metres or radians), row weights c·ω, row energies c·ρ; buffer b's
+        #: row r at b·R + r.
+        self.res = ti.field(ti.f32, shape=2 * R)
+        self.wgt = ti.field(ti.f32, shape=2 * R)
+        self.row_e = ti.field(ti.f32, shape=2 * R)
+        #: (2R,) i32: how a row's weight and energy follow the robust scale σ (``_func_reweight``):
+        #: 0 not at all, 1 / 2 Geman–McClure data → body / body → data, 3 the unmatched body
+        #: vertex's constant c·σ².
+        self.row_cls = ti.field(ti.i32, shape=2 * R)
+        #: (2U, R) f32: dense Jacobian rows, unknown-major (a thread of the normal equations reads
+        #: two contiguous unknown rows); buffer b's unknown q at row b·U + q.
+        self.jac = ti.field(ti.f32, shape=(2 * U, R))
+        #: 0-D i32: the buffer of the current point's rows (0 or 1).
+        self.cur = ti.field(ti.i32, shape=())
         #: (U, U) f64 normal matrix JᵀWJ, (U,) f64 gradient JᵀWr, (U, U) f64 Cholesky factor, step.
         self.A = ti.field(ti.f64, shape=(U, U))
         self.g = ti.field(ti.f64, shape=U)
@@ -500,6 +510,9 @@ class BodyFitter:
         self.scales = ti.Vector.field(5, ti.f32, shape=())
         self._rigid = False
         self._w_kp = self.options.w_keypoints
+        #: the current buffer's rows are not those of x_cur in this stage: the next ``iterate``
+        #: evaluates them first (set by ``run_stage``, ``track`` and ``prepare``).
+        self._need_eval = True
 
     # =========================================================================== host side
     @staticmethod
@@ -542,6 +555,7 @@ class BodyFitter:
         # the smallest candidate stride whose points fit P_cap, chosen on the device
         self._kernel_collect(frame, int(o.data_stride_px))
         self._frame = frame
+        self._need_eval = True
         if _defer:
             self._stats_pending = True
             self.num_points = None
@@ -827,6 +841,7 @@ class BodyFitter:
         if x0 is not None:
             self.x_cur.from_numpy(np.asarray(x0, np.float64))
         self._kernel_reset_lm(self.options.lm_lambda)
+        self._need_eval = True
         for it in range(iterations):
             self.iterate(float(sigmas[it]))
         if iterations == 0:
@@ -894,25 +909,38 @@ class BodyFitter:
 
     def iterate(self, sigma):
         """One LM iteration at robust scale σ (metres); launches only (one, with ``fused`` and
-        the exhaustive nearest scan: ``_kernel_iterate``)."""
+        the exhaustive nearest scan: ``_kernel_iterate``; plus one at a stage's start).
+
+        The first iteration of a stage (``run_stage``, ``track``, after ``prepare``) evaluates
+        the rows at x_cur; every iteration then reweights the current rows at σ, solves, and
+        evaluates the trial with its Jacobian into the other buffer, which an accepted step makes
+        the current one: the body is posed, and its nearest vertices found, once an iteration."""
         if self._fused_ok():
             if self.block_solve and not block_solve_works(self.U):
                 self.block_solve = False
             o = self.options
-            self._kernel_iterate(self.body, self._frame, bool(self._rigid), self.model.num_vertices,
-                                 o.w_data_to_body, o.w_body_to_data / self.V,
-                                 self._w_kp / 25.0, o.keypoint_min_confidence, o.w_joint_limit, self._w_rot,
-                                 o.w_shape, o.w_keypoint_depth, float(sigma), o.keypoint_sigma_px,
-                                 1.0 if self.has_keypoints else 0.0,
-                                 o.occlusion_margin if o.occlusion_margin > 0 else 1e9)
+            args = (self.body, self._frame, bool(self._rigid), self.model.num_vertices,
+                    o.w_data_to_body, o.w_body_to_data / self.V,
+                    self._w_kp / 25.0, o.keypoint_min_confidence, o.w_joint_limit, self._w_rot,
+                    o.w_shape, o.w_keypoint_depth, float(sigma), o.keypoint_sigma_px,
+                    1.0 if self.has_keypoints else 0.0,
+                    o.occlusion_margin if o.occlusion_margin > 0 else 1e9)
+            if self._need_eval:
+                self._kernel_eval_current(*args)
+                self._need_eval = False
+            self._kernel_iterate(*args)
             return
         if self._stats_pending:
             self._take_stats(self.stats.to_numpy(), self._frame)
         self._set_scales(sigma)
-        self._eval(self.x_cur, True, 0)
+        if self._need_eval:
+            self._eval(self.x_cur, True, 0)
+            self._need_eval = False
+        o = self.options
+        self._kernel_reweight(o.w_data_to_body / max(self.num_points, 1), o.w_body_to_data / self.V, float(sigma))
         self._kernel_normal_equations(self.num_points)
         self._solve()
-        self._eval(self.x_trial, False, 1)
+        self._eval(self.x_trial, True, 1)
         self._kernel_accept()
 
     def fit(self, frame, keypoints=None, use_mask=None, start=None) -> BodyFitResult:
@@ -1008,6 +1036,7 @@ class BodyFitter:
         self.stage_in.from_numpy(np.concatenate([x0, self._active_mask(False, not o.track_shape), mean.reshape(-1),
                                                  kp.reshape(-1).astype(np.float64)]))
         self._kernel_stage_in(self.options.lm_lambda)
+        self._need_eval = True
         self._w_rot = o.w_track_temporal
         self._rigid = False
         self._w_kp = o.w_keypoints_fine
@@ -1050,9 +1079,12 @@ class BodyFitter:
 
     # ---- inspection (tests) ----------------------------------------------------------------
     def rows_numpy(self) -> dict:
-        """Residuals, weights, energies (R,) and the Jacobian (R, U) of the last evaluation."""
-        return {"res": self.res.to_numpy(), "wgt": self.wgt.to_numpy(), "row_e": self.row_e.to_numpy(),
-                "jac": self.jac.to_numpy().T, "knn": self.knn_out.indices.to_numpy()[:, 0],
+        """Residuals, weights, energies (R,) and the Jacobian (R, U) of the current buffer (the
+        last ``evaluate_current``'s, or the point the last iteration left as x_cur)."""
+        b, R, U = int(self.cur[None]), self.R, self.U
+        return {"res": self.res.to_numpy()[b * R: (b + 1) * R], "wgt": self.wgt.to_numpy()[b * R: (b + 1) * R],
+                "row_e": self.row_e.to_numpy()[b * R: (b + 1) * R],
+                "jac": self.jac.to_numpy()[b * U: (b + 1) * U].T, "knn": self.knn_out.indices.to_numpy()[:, 0],
                 "P": self.num_points, "V": self.V, "P_cap": self.P_cap}
 
     # =========================================================================== kernels
@@ -1220,8 +1252,8 @@ class BodyFitter:
     def _func_rows(self, body: ti.template(), frame: ti.template(), nn: ti.template(), n_pts, c_d2b, c_b2d,
                    c_kp, kp_min_conf, c_lim, c_small, c_shape, with_jac, rigid, target, c_kpd, sc):
         """The rows, their IRLS weights and energies, the Jacobian (``with_jac``) and their sum
-        into E(x_cur) (``target`` 0) or E(x_trial) (1); ``sc`` the 5 scales of ``scales``.
-        Top-level loops (the kernel's parallel tasks)."""
+        into E(x_cur) (``target`` 0: the current buffer) or E(x_trial) (1: the other buffer);
+        ``sc`` the 5 scales of ``scales``. Top-level loops (the kernel's parallel tasks)."""
         K = ti.static(self.K)
         B = ti.static(self.B)
         U = ti.static(self.U)
@@ -1237,10 +1269,15 @@ class BodyFitter:
         # rigid stage: ∂x/∂θ_root,c = ω_c × (x − P_root) for every body point x, ω = J_l(θ_root) e_c
         Jl = ti_so3_left_jacobian(body.pose[0])
         p_root = body.joints[0]
+        R = ti.static(self.R)
         for r in range(self.R):
+            buf = self.cur[None]
+            if target != 0:
+                buf = 1 - buf
             res = 0.0
             w = 0.0
             e = 0.0
+            cls = 0           # how w and e follow σ (``row_cls``)
             kind = 0          # 0 none, 1 vertex point-to-plane, 2 keypoint, 3 prior (own columns)
             vi = -1
             nrm = ti.Vector([0.0, 0.0, 0.0])
@@ -1257,6 +1294,7 @@ class BodyFitter:
                         ee, ww = self._func_gm(res, sigma)
                         e = c_d2b * ee
                         w = c_d2b * ww
+                        cls = 1
                         sign = -1.0
                         kind = 1
             elif r < P + V:
@@ -1269,11 +1307,13 @@ class BodyFitter:
                     pj = ti.cast(ti.round(u), ti.i32)
                     pi = ti.cast(ti.round(vv), ti.i32)
                     e = c_b2d * sigma * sigma
+                    cls = 3
                     if 0 <= pi < self.height and 0 <= pj < self.width:
                         if self.person[pi, pj] != 0 and frame.valid[pi, pj] == PIXEL_SURFEL:
                             q = frame.vertex[pi, pj]
                             if v[2] > q[2] + sc[4]:
                                 e = 0.0           # behind the surface seen: occluded, free
+                                cls = 0
                             else:
                                 nrm = frame.normal[pi, pj]
                                 pos = v
@@ -1281,6 +1321,7 @@ class BodyFitter:
                                 ee, ww = self._func_gm(res, sigma)
                                 e = c_b2d * ee
                                 w = c_b2d * ww
+                                cls = 2
                                 kind = 1
             elif r < base_lim:
                 k = (r - base_kp) // 3
@@ -1352,9 +1393,10 @@ class BodyFitter:
                     w = c_shape
                     e = c_shape * res * res
                     kind = 5
-            self.res[r] = res
-            self.wgt[r] = w
-            self.row_e[r] = e
+            self.res[buf * R + r] = res
+            self.wgt[buf * R + r] = w
+            self.row_e[buf * R + r] = e
+            self.row_cls[buf * R + r] = cls
             if with_jac != 0:
                 for q in range(U):
                     val = 0.0
@@ -1400,11 +1442,21 @@ class BodyFitter:
                     elif kind == 5:
                         if q == 3 * K + (r - base_shape):
                             val = 1.0
-                    self.jac[q, r] = val
+                    self.jac[buf * U + q, r] = val
+        self._func_sum_energy(target)
+
+    @ti.func
+    def _func_sum_energy(self, target):
+        """Σ row_e of the current (``target`` 0) or the other buffer into e_cur or e_trial
+        (float64, lane partial sums: two top-level loops)."""
+        R = ti.static(self.R)
         for lane in range(_LANES):
+            buf = self.cur[None]
+            if target != 0:
+                buf = 1 - buf
             acc = ti.cast(0.0, ti.f64)
             for s in range((self.R - lane + _LANES - 1) // _LANES):
-                acc += ti.cast(self.row_e[lane + s * _LANES], ti.f64)
+                acc += ti.cast(self.row_e[buf * R + lane + s * _LANES], ti.f64)
             self._lane_e[lane] = acc
         for _ in range(1):
             acc = ti.cast(0.0, ti.f64)
@@ -1414,6 +1466,29 @@ class BodyFitter:
                 self.e_cur[None] = acc
             else:
                 self.e_trial[None] = acc
+
+    @ti.func
+    def _func_reweight(self, c_d2b, c_b2d, sigma):
+        """The current buffer's weights and energies at robust scale σ (from its residuals and
+        ``row_cls``; the same expressions as ``_func_rows``'), then E(x_cur) into e_cur."""
+        R = ti.static(self.R)
+        for r in range(self.R):
+            o = self.cur[None] * R + r
+            cls = self.row_cls[o]
+            if cls == 1 or cls == 2:
+                c = c_d2b
+                if cls == 2:
+                    c = c_b2d
+                ee, ww = self._func_gm(self.res[o], sigma)
+                self.row_e[o] = c * ee
+                self.wgt[o] = c * ww
+            elif cls == 3:
+                self.row_e[o] = c_b2d * sigma * sigma
+        self._func_sum_energy(0)
+
+    @ti.kernel
+    def _kernel_reweight(self, c_d2b: ti.f32, c_b2d: ti.f32, sigma: ti.f32):
+        self._func_reweight(c_d2b, c_b2d, sigma)
 
     @ti.kernel
     def _kernel_normal_equations(self, n_pts: ti.i32):
@@ -1429,31 +1504,36 @@ class BodyFitter:
         sums in registers, no atomics."""
         P = ti.static(self.P_cap)
         R = ti.static(self.R)
+        U = ti.static(self.U)
         L = ti.static(NE_LANES)
         n_live = n_pts + (R - P)
         if ti.static(not self._lane_sums):
             for p in range(self.n_pairs):
+                ro = self.cur[None] * R
+                jo = self.cur[None] * U
                 a = self.pair_a[p]
                 b = self.pair_b[p]
                 acc = ti.cast(0.0, ti.f64)
                 if self.active[a] != 0 and self.active[b] != 0:
                     for r in range(n_pts):
-                        acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
+                        acc += ti.cast(self.wgt[ro + r] * self.jac[jo + a, r] * self.jac[jo + b, r], ti.f64)
                     for r in range(P, R):
-                        acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.jac[b, r], ti.f64)
+                        acc += ti.cast(self.wgt[ro + r] * self.jac[jo + a, r] * self.jac[jo + b, r], ti.f64)
                 self.A[a, b] = acc
                 self.A[b, a] = acc
             for a in range(self.U):
+                ro = self.cur[None] * R
+                jo = self.cur[None] * U
                 acc = ti.cast(0.0, ti.f64)
                 if self.active[a] != 0:
                     for r in range(n_pts):
-                        acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
+                        acc += ti.cast(self.wgt[ro + r] * self.jac[jo + a, r] * self.res[ro + r], ti.f64)
                     for r in range(P, R):
-                        acc += ti.cast(self.wgt[r] * self.jac[a, r] * self.res[r], ti.f64)
+                        acc += ti.cast(self.wgt[ro + r] * self.jac[jo + a, r] * self.res[ro + r], ti.f64)
                 self.g[a] = acc
         else:
             ti_lane_partial_sums(self.n_pairs, self.U, L, self.pair_a, self.pair_b, self.active, self.wgt, self.jac,
-                                 self.res, self.A_part, self.g_part, n_pts, P - n_pts, n_live)
+                                 self.res, self.A_part, self.g_part, n_pts, P - n_pts, n_live, self.cur, R)
             for p in range(self.n_pairs):
                 a = self.pair_a[p]
                 b = self.pair_b[p]
@@ -1529,6 +1609,7 @@ class BodyFitter:
                 for i in range(self.U):
                     self.x_cur[i] = self.x_trial[i]
                 self.e_cur[None] = self.e_trial[None]
+                self.cur[None] = 1 - self.cur[None]          # the trial's rows are the current ones
                 self.lam[None] = ti.max(self.lam[None] / 3.0, 1e-9)
                 self.accepted[None] += 1
             else:
@@ -1539,12 +1620,37 @@ class BodyFitter:
                         n_vertices: ti.i32, w_d2b: ti.f64, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32,
                         c_lim: ti.f32, c_small: ti.f32, c_shape: ti.f32, c_kpd: ti.f32, sigma: ti.f32,
                         kp_sigma_px: ti.f64, kp_on: ti.f32, occlusion: ti.f32):
-        """One LM iteration in one launch (``iterate`` with the exhaustive nearest scan): the body
-        at x_cur with its Jacobians, nearest vertices, rows, normal equations, the damped solve
-        into x_trial, the body at x_trial, its rows, and the step's acceptance — each stage the
-        same code as the separate kernels', as this kernel's tasks. The point count and the
-        keypoint scale (mean depth / f) come from ``prepare``'s fields, not the host."""
+        """One LM iteration in one launch (``iterate`` with the exhaustive nearest scan): the
+        current rows reweighted at σ, normal equations, the damped solve into x_trial, the body at
+        x_trial with its Jacobians, nearest vertices, its rows into the other buffer, and the
+        step's acceptance — each stage the same code as the separate kernels', as this kernel's
+        tasks. The point count and the keypoint scale (mean depth / f) come from ``prepare``'s
+        fields, not the host."""
         # (in float64, then rounded, as the host computes them for the separate kernels)
+        n_pts = ti.min(self.n_points[None], self.P_cap)
+        c_d2b = ti.cast(w_d2b / ti.max(ti.cast(n_pts, ti.f64), 1.0), ti.f32)
+        kp_scale64 = ti.cast(self.stats[None][2], ti.f64) / ti.cast(frame.intrinsics[None][0], ti.f64)
+        sc = ti.Vector([sigma, ti.cast(kp_sigma_px * kp_scale64, ti.f32), ti.cast(kp_scale64, ti.f32), kp_on,
+                        occlusion])
+        self._func_reweight(c_d2b, c_b2d, sigma)
+        self._func_normal_equations(n_pts)
+        if ti.static(self.block_solve):
+            self._func_solve_block()
+        else:
+            self._func_solve()
+        ti_pose_from_vector(body, self.x_trial, ti.static(not rigid))
+        self.nearest.func_query(body.vertices, n_vertices, self.points, n_pts, self.knn_out.indices)
+        self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,
+                        c_shape, 1, ti.static(1 if rigid else 0), 1, c_kpd, sc)
+        self._func_accept()
+
+    @ti.kernel
+    def _kernel_eval_current(self, body: ti.template(), frame: ti.template(), rigid: ti.template(),
+                             n_vertices: ti.i32, w_d2b: ti.f64, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32,
+                             c_lim: ti.f32, c_small: ti.f32, c_shape: ti.f32, c_kpd: ti.f32, sigma: ti.f32,
+                             kp_sigma_px: ti.f64, kp_on: ti.f32, occlusion: ti.f32):
+        """A stage's first evaluation in one launch (``_kernel_iterate``'s companion): the body
+        at x_cur with its Jacobians, nearest vertices and its rows into the current buffer."""
         n_pts = ti.min(self.n_points[None], self.P_cap)
         c_d2b = ti.cast(w_d2b / ti.max(ti.cast(n_pts, ti.f64), 1.0), ti.f32)
         kp_scale64 = ti.cast(self.stats[None][2], ti.f64) / ti.cast(frame.intrinsics[None][0], ti.f64)
@@ -1554,16 +1660,6 @@ class BodyFitter:
         self.nearest.func_query(body.vertices, n_vertices, self.points, n_pts, self.knn_out.indices)
         self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,
                         c_shape, 1, ti.static(1 if rigid else 0), 0, c_kpd, sc)
-        self._func_normal_equations(n_pts)
-        if ti.static(self.block_solve):
-            self._func_solve_block()
-        else:
-            self._func_solve()
-        ti_pose_from_vector(body, self.x_trial, False)
-        self.nearest.func_query(body.vertices, n_vertices, self.points, n_pts, self.knn_out.indices)
-        self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,
-                        c_shape, 0, ti.static(1 if rigid else 0), 1, c_kpd, sc)
-        self._func_accept()
 
     @ti.kernel
     def _kernel_stage_in(self, lam: ti.f64):

@@ -659,7 +659,7 @@ class BodyRefiner:
         """Per-lane partial sums of Σ ω J_a J_b (upper triangle) and Σ ω J_a D, float64."""
         N = ti.static(self.N)
         ti_lane_partial_sums(self.n_pairs, self.U, NE_LANES, self.pair_a, self.pair_b, self.active, self.wgt,
-                             self.jac, self.res, self.A_part, self.g_part, N, 0, N)
+                             self.jac, self.res, self.A_part, self.g_part, N, 0, N, None, N)
 
     @ti.kernel
     def _kernel_reduce(self):

@@ -23,14 +23,14 @@ from taichi.lang import impl as _ti_impl
 #: 2026-12-23, ``benchmarks/micro_cholesky.py``).
 SOLVE_BLOCK = 512
 
-#: the most unknowns ``ti_block_masked_cholesky_solve`` factors in shared memory (the packed
-#: bordered triangle plus the step, (U+1)(U+2)/2 + U float64 values, must stay under the 48 KiB
-#: of static shared memory a CUDA block may have: U ≤ 108; U = 106, the built-in body's fit,
-#: takes 46.0 KiB). 0: the global path is the faster one at the tracking's held pattern (H200,
-#: 2026-12-23, ``benchmarks/micro_cholesky.py``, 512 threads: shared 252 µs, global 216 µs; with
-#: nothing held 226 against 273 µs). A benchmark may set it
-#: by the environment variable ``TIFUSION_SHARED_CHOLESKY`` (read at import; at most 108).
-SHARED_MAX_UNKNOWNS = min(int(os.environ.get("TIFUSION_SHARED_CHOLESKY", "0") or 0), 108)
+#: the most unknowns ``ti_block_masked_cholesky_solve`` solves in shared memory: the compact
+#: solve's scratch (``compact_solve_shared_bytes``: the packed lower triangle, two f64 and two
+#: i32 vectors) must fit the 48 KiB of static shared memory a CUDA block may have, so U ≤ 107
+#: (U = 106, the built-in body's fit, takes 46.8 KiB); larger systems take the global path. A
+#: benchmark may lower it (0: always the global path) by the environment variable
+#: ``TIFUSION_SHARED_CHOLESKY`` (read at import).
+SHARED_LIMIT = 107
+SHARED_MAX_UNKNOWNS = min(int(os.environ.get("TIFUSION_SHARED_CHOLESKY", str(SHARED_LIMIT)) or 0), SHARED_LIMIT)
 
 
 def block_solve_available() -> bool:
@@ -187,9 +187,10 @@ def ti_block_masked_cholesky_solve(t, BD: ti.template(), A: ti.template(), g: ti
     result and return value as the serial version (to float64 rounding: the order of the
     subtractions differs); ``L``'s lower triangle holds the factor when the return value is 1.
 
-    Up to ``SHARED_MAX_UNKNOWNS`` unknowns the factor and the step live in the block's shared
-    memory (``ti_packed_cholesky_solve``, one barrier a column) and only the result goes to ``L``
-    and ``delta``; larger systems work in ``L`` itself (global memory, ~4U barrier steps).
+    Up to ``SHARED_MAX_UNKNOWNS`` unknowns the system is gathered to its active unknowns in the
+    block's shared memory and solved there (``ti_compact_ldl_solve``, one barrier a column) and
+    only the result goes to ``L`` and ``delta``; larger systems work in ``L`` itself (global
+    memory, ~4U barrier steps).
     """
     ok = 0
     if ti.static(U <= SHARED_MAX_UNKNOWNS):
@@ -224,120 +225,153 @@ def _sync(BD: ti.template()):
         _block_sync()
 
 
-def packed_solve_sizes(U: int) -> tuple:
-    """(entries of S, entries of X) of ``ti_packed_cholesky_solve`` at U unknowns."""
-    return (U + 1) * (U + 2) // 2, U
+def compact_solve_sizes(U: int) -> tuple:
+    """(f64 entries of the packed triangle S, of each f64 vector, of each i32 vector) that
+    ``ti_compact_ldl_solve`` needs as scratch at U unknowns."""
+    return U * (U + 1) // 2, U, U
+
+
+def compact_solve_shared_bytes(U: int) -> int:
+    """Bytes of block shared memory the compact solve takes at U unknowns (S, B, X f64; P, Q i32)."""
+    ns, nv, ni = compact_solve_sizes(U)
+    return 8 * (ns + 2 * nv) + 4 * 2 * ni
 
 
 @ti.func
-def ti_packed_cholesky_solve(t, BD: ti.template(), S: ti.template(), X: ti.template(), A: ti.template(),
-                             g: ti.template(), active: ti.template(), L: ti.template(),
-                             delta: ti.template(), U: ti.template(), lam, floor, eps):
-    """``ti_masked_cholesky_solve`` by BD threads with one barrier per column step, in the packed
-    scratch ``S`` ((U+1)(U+2)/2 f64: the lower triangle of the system bordered by the right-hand
-    side as row U) and ``X`` (U f64). ``ti_block_masked_cholesky_solve`` runs it in the block's
-    shared memory; with BD = 1 it runs in one thread on any backend (on scratch fields), which
-    is how the CPU tests check its index arithmetic.
+def ti_compact_ldl_solve(t, BD: ti.template(), S: ti.template(), B: ti.template(), X: ti.template(),
+                         P: ti.template(), Q: ti.template(), A: ti.template(), g: ti.template(),
+                         active: ti.template(), L: ti.template(), delta: ti.template(), U: ti.template(),
+                         lam, floor, eps):
+    """``ti_masked_cholesky_solve`` by the BD threads of one block on the active unknowns only,
+    with one barrier a column step, in the scratch ``S`` (U(U+1)/2 f64: the packed lower
+    triangle of the compacted damped system), ``B``, ``X`` (U f64: right-hand side, step) and
+    ``P``, ``Q`` (U i32: each unknown's compact position, −1 held; the unknown at each position).
+    ``ti_block_masked_cholesky_solve`` runs it in the block's shared memory; with BD = 1 it runs
+    in one thread on any backend (on scratch fields), which is how the CPU tests check it.
 
-    Right-looking, one barrier a column: step j reads the pivot s_j (final after step j − 1),
-    subtracts S_ij S_cj / s_j from every trailing entry (j < c ≤ i ≤ U, the corner (U, U)
-    excepted; threads over the flattened trailing triangle) and, in the same phase, scales
-    column j − 1 (which step j does not read) by 1/√s_{j−1}. The bordered row ends as
-    y = L⁻¹(−g); the backward solve Lᵀδ = y is U more barrier steps. Returns 1, or 0 when a
-    pivot is not positive (or NaN): δ is then 0 and ``L`` is not written; else ``L``'s lower
-    triangle holds the factor.
+    The n active unknowns are gathered first (the held ones' identity rows cost nothing), then a
+    right-looking LDLᵀ elimination: step j subtracts S_ij S_cj / s_j from every trailing entry
+    (j < c ≤ i < n) and S_ij B_j / s_j from B_i, the threads laid out as TY rows × TX columns of
+    the trailing triangle (a warp writes consecutive entries of one row; no index division). The
+    column below each pivot is left unscaled (D Lᵀ's row), so B ends as L⁻¹(−g) scaled by D and
+    the backward solve is δ_k = (B_k − Σ_{i>k} S_ik δ_i) / s_k, n more barrier steps. Returns 1,
+    or 0 when a pivot is not positive (or NaN): δ is then 0 and ``L`` is not written; else ``L``
+    (U, U) holds the Cholesky factor in its lower triangle (held unknowns: identity rows), as the
+    other paths leave it.
     """
-    M = ti.static(U + 1)
-    NT = ti.static((U + 1) * (U + 2) // 2)
-    p0 = t
-    while p0 < NT:
-        i = _tri_row(p0)
-        c = p0 - i * (i + 1) // 2
-        v = ti.cast(0.0, ti.f64)
-        if i < U:
-            v = _func_damped_entry(A, active, i, c, lam, floor, eps)
-        elif c < U and active[c] != 0:
-            v = -g[c]
-        S[p0] = v
-        p0 += BD
+    TX = ti.static(min(32, BD))
+    TY = ti.static(max(BD // TX, 1))
+    tx = t % TX
+    ty = t // TX
+    # 1. the active unknowns' compact positions (each thread sums the flags before its unknowns)
+    a0 = t
+    while a0 < U:
+        X[a0] = ti.cast(active[a0] != 0, ti.f64)
+        a0 += BD
     _sync(BD)
+    n = 0
+    for k in range(U):
+        n += ti.cast(X[k], ti.i32)
+    a1 = t
+    while a1 < U:
+        pos = -1
+        if X[a1] != 0.0:
+            pos = 0
+            for k in range(a1):
+                pos += ti.cast(X[k], ti.i32)
+            Q[pos] = a1
+        P[a1] = pos
+        a1 += BD
+    _sync(BD)
+    # 2. the damped compact system (lower triangle) and the right-hand side
+    i0 = ty
+    while i0 < n:
+        base = i0 * (i0 + 1) // 2
+        ai = Q[i0]
+        c0 = tx
+        while c0 <= i0:
+            m = A[ai, Q[c0]]
+            if c0 == i0:
+                m = m + lam * (m + floor) + eps
+            S[base + c0] = m
+            c0 += TX
+        i0 += TY
+    b0 = t
+    while b0 < n:
+        B[b0] = -g[Q[b0]]
+        b0 += BD
+    _sync(BD)
+    # 3. elimination, one barrier a column
     ok = 1
-    s_prev = ti.cast(1.0, ti.f64)
-    prev = -1                                  # the last active column stepped
-    for j in range(U):
-        # a held unknown's column is the identity's (pivot 1, nothing below it, 0 in the
-        # bordered row): its step changes nothing and is skipped (every thread alike)
-        if active[j] != 0:
-            s = S[_tri(j, j)]
-            if s <= 1e-30 or s != s:
-                ok = 0
-            if ok == 1:
-                inv_s = 1.0 / s
-                n = M - 1 - j                  # trailing rows j+1..U
-                total = n * (n + 1) // 2
-                q = t
-                while q < total:
-                    r = _tri_row(q)
-                    i = j + 1 + r
-                    c = j + 1 + q - r * (r + 1) // 2
-                    if c < U:
-                        S[_tri(i, c)] = S[_tri(i, c)] - S[_tri(i, j)] * S[_tri(c, j)] * inv_s
-                    q += BD
-                if prev >= 0:                  # the previous active column, idle in this step
-                    d_prev = ti.sqrt(s_prev)
-                    inv_d = 1.0 / d_prev
-                    i2 = prev + 1 + t
-                    while i2 < M:
-                        S[_tri(i2, prev)] = S[_tri(i2, prev)] * inv_d
-                        i2 += BD
-                    if t == 0:
-                        S[_tri(prev, prev)] = d_prev
-            s_prev = s
-            prev = j
-            _sync(BD)
-    if ok == 1:
-        if prev >= 0:                          # the last active column (below it: held rows, 0)
-            d_last = ti.sqrt(s_prev)
-            if t == 0:
-                S[_tri(prev, prev)] = d_last
-                S[_tri(U, prev)] = S[_tri(U, prev)] / d_last
-        _sync(BD)
-        for kk in range(U):                    # backward: Lᵀ δ = y, y in row U
-            k = U - 1 - kk
-            if active[k] != 0:
-                xk = S[_tri(U, k)] / S[_tri(k, k)]
-                if t == 0:
-                    X[k] = xk
-                i3 = t
-                while i3 < k:
-                    S[_tri(U, i3)] = S[_tri(U, i3)] - S[_tri(k, i3)] * xk
-                    i3 += BD
-                _sync(BD)
-            elif t == 0:
-                X[k] = 0.0
-        _sync(BD)
-        p1 = t
-        while p1 < NT - M:                     # the factor out, for callers that use it
-            i = _tri_row(p1)
-            L[i, p1 - i * (i + 1) // 2] = S[p1]
-            p1 += BD
-    i4 = t
-    while i4 < U:
-        v = ti.cast(0.0, ti.f64)
+    for j in range(n):
+        s = S[j * (j + 1) // 2 + j]
+        if s <= 1e-30 or s != s:
+            ok = 0
         if ok == 1:
-            v = X[i4]
-        delta[i4] = v
-        i4 += BD
+            inv_s = 1.0 / s
+            bj = B[j]
+            i = j + 1 + ty
+            while i < n:
+                base = i * (i + 1) // 2
+                lij = S[base + j] * inv_s
+                c = j + 1 + tx
+                while c <= i:
+                    S[base + c] = S[base + c] - lij * S[c * (c + 1) // 2 + j]
+                    c += TX
+                if tx == 0:
+                    B[i] = B[i] - lij * bj
+                i += TY
+        _sync(BD)
+    # 4. backward: δ_k = (B_k − Σ_{i>k} S_ik δ_i) / s_k, column-oriented
+    for kk in range(n):
+        k = n - 1 - kk
+        if ok == 1:
+            xk = B[k] / S[k * (k + 1) // 2 + k]
+            if t == 0:
+                X[k] = xk
+            base = k * (k + 1) // 2
+            i = t
+            while i < k:
+                B[i] = B[i] - S[base + i] * xk
+                i += BD
+        _sync(BD)
+    # 5. the step and the factor back at the unknowns' own indices
+    a2 = t
+    while a2 < U:
+        v = ti.cast(0.0, ti.f64)
+        p = P[a2]
+        if ok == 1 and p >= 0:
+            v = X[p]
+        delta[a2] = v
+        a2 += BD
+    if ok == 1:
+        e = t
+        while e < U * U:
+            a = e // U
+            b = e - a * U
+            if b <= a:
+                pa = P[a]
+                pb = P[b]
+                v = ti.cast(0.0, ti.f64)
+                if pa >= 0 and pb >= 0:
+                    v = S[pa * (pa + 1) // 2 + pb] / ti.sqrt(S[pb * (pb + 1) // 2 + pb])
+                elif a == b:
+                    v = 1.0
+                L[a, b] = v
+            e += BD
     return ok
 
 
 @ti.func
 def _block_solve_shared(t, BD: ti.template(), A: ti.template(), g: ti.template(), active: ti.template(),
                         L: ti.template(), delta: ti.template(), U: ti.template(), lam, floor, eps):
-    """``ti_packed_cholesky_solve`` in the block's shared memory."""
-    S = ti.simt.block.SharedArray(((U + 1) * (U + 2) // 2,), ti.f64)
+    """``ti_compact_ldl_solve`` in the block's shared memory."""
+    S = ti.simt.block.SharedArray((U * (U + 1) // 2,), ti.f64)
+    B = ti.simt.block.SharedArray((U,), ti.f64)
     X = ti.simt.block.SharedArray((U,), ti.f64)
-    return ti_packed_cholesky_solve(t, BD, S, X, A, g, active, L, delta, U, lam, floor, eps)
+    P = ti.simt.block.SharedArray((U,), ti.i32)
+    Q = ti.simt.block.SharedArray((U,), ti.i32)
+    return ti_compact_ldl_solve(t, BD, S, B, X, P, Q, A, g, active, L, delta, U, lam, floor, eps)
 
 
 @ti.func
@@ -423,19 +457,30 @@ def _block_solve_global(t, BD: ti.template(), A: ti.template(), g: ti.template()
     return ok
 
 
+def _given(x) -> bool:
+    return x is not None
+
+
 @ti.func
 def ti_lane_partial_sums(n_pairs: ti.template(), U: ti.template(), L: ti.template(), pair_a: ti.template(),
                          pair_b: ti.template(), active: ti.template(), wgt: ti.template(), jac: ti.template(),
-                         res: ti.template(), A_part: ti.template(), g_part: ti.template(), n_first, gap, n_live):
+                         res: ti.template(), A_part: ti.template(), g_part: ti.template(), n_first, gap, n_live,
+                         buf: ti.template(), R: ti.template()):
     """Per-lane partial sums of the normal equations, float64: ``A_part[p·L + lane]`` = Σ ω J_a J_b
     over the rows of that lane for the upper-triangle pair p = (pair_a[p], pair_b[p]), and
     ``g_part[a·L + lane]`` = Σ ω J_a r; the live rows are k = 0..n_live−1, row k itself below
     ``n_first`` and row k + ``gap`` from there on (the fit's point rows, then its other rows).
-    ``jac`` (U, R) unknown-major, ``wgt`` and ``res`` (R,); held unknowns (``active`` 0) sum 0.
-    A lane takes every L-th live row, so the threads of a warp read consecutive rows. Two
-    top-level loops: call it from a kernel's top level."""
+    ``jac`` (nU, R) unknown-major, ``wgt`` and ``res`` (nR,): buffer b = ``buf[None]`` (a 0-D i32
+    field, or None for one buffer) at rows b·U.. of ``jac`` and entries b·R.. of ``wgt``, ``res``;
+    held unknowns (``active`` 0) sum 0. A lane takes every L-th live row, so the threads of a
+    warp read consecutive rows. Two top-level loops: call it from a kernel's top level."""
     steps = (n_live + L - 1) // L
     for t in range(n_pairs * L):
+        ro = 0
+        if ti.static(_given(buf)):
+            ro = buf[None]
+        jo = ro * U
+        ro = ro * R
         p = t // L
         lane = t % L
         a = pair_a[p]
@@ -448,11 +493,16 @@ def ti_lane_partial_sums(n_pairs: ti.template(), U: ti.template(), L: ti.templat
                     r = k
                     if k >= n_first:
                         r = k + gap
-                    w = wgt[r]
+                    w = wgt[ro + r]
                     if w != 0.0:
-                        acc += ti.cast(w * jac[a, r] * jac[b, r], ti.f64)
+                        acc += ti.cast(w * jac[jo + a, r] * jac[jo + b, r], ti.f64)
         A_part[t] = acc
     for t in range(U * L):
+        ro = 0
+        if ti.static(_given(buf)):
+            ro = buf[None]
+        jo = ro * U
+        ro = ro * R
         a = t // L
         lane = t % L
         acc = ti.cast(0.0, ti.f64)
@@ -463,9 +513,9 @@ def ti_lane_partial_sums(n_pairs: ti.template(), U: ti.template(), L: ti.templat
                     r = k
                     if k >= n_first:
                         r = k + gap
-                    w = wgt[r]
+                    w = wgt[ro + r]
                     if w != 0.0:
-                        acc += ti.cast(w * jac[a, r] * res[r], ti.f64)
+                        acc += ti.cast(w * jac[jo + a, r] * res[ro + r], ti.f64)
         g_part[t] = acc
 
 

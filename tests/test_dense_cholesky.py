@@ -9,9 +9,9 @@ import pytest
 import taichi as ti
 
 from tifusion.solvers.dense_cholesky import (SOLVE_BLOCK, _block_solve_global, block_solve_available, block_solve_works,
-                                             np_masked_cholesky_solve, packed_solve_sizes,
-                                             ti_block_masked_cholesky_solve, ti_masked_cholesky_solve,
-                                             ti_packed_cholesky_solve)
+                                             compact_solve_shared_bytes, compact_solve_sizes, np_masked_cholesky_solve,
+                                             ti_block_masked_cholesky_solve, ti_compact_ldl_solve,
+                                             ti_masked_cholesky_solve)
 
 TOL_F64 = 1e-9
 U = 24
@@ -133,27 +133,30 @@ def test_indefinite_system_is_refused(rig):
 
 
 @ti.data_oriented
-class _PackedRig(_Rig):
-    """The packed one-barrier-per-column solve (the shared-memory path's code) run by ONE thread
+class _CompactRig(_Rig):
+    """The compact one-barrier-per-column solve (the shared-memory path's code) run by ONE thread
     on scratch fields: every phase in order, so its index arithmetic is checked on any backend."""
 
     def __init__(self, n):
         super().__init__(n)
-        ns, nx = packed_solve_sizes(n)
+        ns, nv, ni = compact_solve_sizes(n)
         self.S = ti.field(ti.f64, shape=ns)
-        self.X = ti.field(ti.f64, shape=nx)
+        self.B = ti.field(ti.f64, shape=nv)
+        self.X = ti.field(ti.f64, shape=nv)
+        self.P = ti.field(ti.i32, shape=ni)
+        self.Q = ti.field(ti.i32, shape=ni)
 
     @ti.kernel
     def solve(self, lam: ti.f64, floor: ti.f64, eps: ti.f64):
         n = ti.static(self.n)
         for t in range(1):
-            self.ok[None] = ti_packed_cholesky_solve(t, 1, self.S, self.X, self.A, self.g, self.active, self.L,
-                                                     self.delta, n, lam, floor, eps)
+            self.ok[None] = ti_compact_ldl_solve(t, 1, self.S, self.B, self.X, self.P, self.Q, self.A, self.g,
+                                                 self.active, self.L, self.delta, n, lam, floor, eps)
 
 
 @pytest.fixture(scope="module")
-def packed_rigs():
-    return {n: _PackedRig(n) for n in (1, 7, 106)}
+def compact_rigs():
+    return {n: _CompactRig(n) for n in (1, 7, 106)}
 
 
 @ti.data_oriented
@@ -176,7 +179,25 @@ def test_global_path_matches_numpy(n):
 
 
 @pytest.mark.parametrize("n", [1, 7, 106])
-def test_packed_solve_matches_numpy(packed_rigs, n):
-    """Step, factor (lower triangle) and verdict of the packed solve against numpy, with held
-    unknowns and damping; an indefinite system is refused with a zero step."""
-    _check_against_numpy(packed_rigs[n], n, seed=100 + n, factor=True)
+def test_compact_solve_matches_numpy(compact_rigs, n):
+    """Step, factor (lower triangle, held unknowns' rows the identity's) and verdict of the
+    compact solve against numpy, with held unknowns and damping; an indefinite system is
+    refused with a zero step."""
+    _check_against_numpy(compact_rigs[n], n, seed=100 + n, factor=True)
+
+
+def test_compact_solve_everything_held(compact_rigs):
+    """Every unknown held: a zero step, the identity factor, status 1."""
+    rig = compact_rigs[7]
+    rig.A.from_numpy(np.full((7, 7), 3.0))
+    rig.g.from_numpy(np.ones(7))
+    rig.active.from_numpy(np.zeros(7, np.int32))
+    rig.solve(0.1, 0.0, 0.0)
+    assert rig.ok[None] == 1
+    assert np.all(rig.delta.to_numpy() == 0.0)
+    np.testing.assert_array_equal(np.tril(rig.L.to_numpy()), np.eye(7))
+
+
+def test_compact_solve_fits_the_shared_memory_at_the_body_size():
+    """The built-in body's 106 unknowns take the shared path (48 KiB of static shared memory)."""
+    assert compact_solve_shared_bytes(106) <= 48 * 1024 < compact_solve_shared_bytes(108)
