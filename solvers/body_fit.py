@@ -83,7 +83,8 @@ from tifusion.fields.frame import PIXEL_SURFEL
 
 from .body_prior import pose_prior_arrays
 from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
-                             ti_lane_partial_sums, ti_masked_cholesky_solve)
+                             ti_lane_partial_sums, ti_masked_cholesky_solve, ti_tiled_normal_equations,
+                             tiled_partials)
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions, NearestPoint
 from .lbs import pose_from_vector, ti_pose_from_vector
@@ -115,6 +116,10 @@ RELAXED_POSE = "down"
 #: evaluation at the fit's size (U = 106, 37 held, 5600 rows) against 164 µs at 32 (H200,
 #: 2026-12-23, ``benchmarks/micro_normal_equations.py``).
 NE_LANES = 128
+#: rows per tile and threads per block of ``ti_tiled_normal_equations`` (the GPU's default way to
+#: form the normal equations: each Jacobian value read once per tile, not once per entry).
+NE_CHUNK = 32
+NE_BLOCK = 256
 _LANES = 256
 #: The person points' candidate strides: ``data_stride_px`` plus these (one pass counts the
 #: points of every candidate; the smallest whose points fit ``max_points`` is used).
@@ -346,7 +351,7 @@ class BodyFitter:
     def __init__(self, model, height: int, width: int, options: BodyFitOptions | None = None,
                  segmentation: SegmentationOptions | None = None, keypoint_map=None,
                  block_solve: bool | None = None, lane_sums: bool | None = None,
-                 exhaustive_nearest: bool | None = None):
+                 exhaustive_nearest: bool | None = None, normal_equations: str | None = None):
         self.model = model
         self.body = model.fields
         self.options = (options or BodyFitOptions()).validate()
@@ -483,9 +488,26 @@ class BodyFitter:
         self.A = ti.field(ti.f64, shape=(U, U))
         self.g = ti.field(ti.f64, shape=U)
         self.L = ti.field(ti.f64, shape=(U, U))
-        #: (U(U+1)/2 · NE_LANES,) / (U · NE_LANES,) f64: per-lane partial sums of A and g.
-        self.A_part = ti.field(ti.f64, shape=self.n_pairs * NE_LANES)
-        self.g_part = ti.field(ti.f64, shape=U * NE_LANES)
+        #: how the normal equations are formed: "entry" (one thread per entry down the rows:
+        #: the CPU's), "lanes" (NE_LANES threads per entry, ``ti_lane_partial_sums``) or "tiled"
+        #: (row tiles in shared memory, ``ti_tiled_normal_equations``: the GPU's default); the
+        #: same sums to float64 rounding. ``lane_sums`` True / False picks "lanes" / "entry".
+        if normal_equations is None:
+            normal_equations = ("tiled" if block_solve_available() else "entry") if lane_sums is None else (
+                "lanes" if lane_sums else "entry")
+        if normal_equations not in ("entry", "lanes", "tiled"):
+            raise ValueError(f"BodyFitter: normal_equations must be entry, lanes or tiled, not {normal_equations!r}")
+        self._ne_mode = normal_equations
+        self._lane_sums = normal_equations == "lanes"
+        self._ne_tiles = tiled_partials(R, NE_CHUNK)
+        n_part = max(NE_LANES, self._ne_tiles)
+        #: (U(U+1)/2 · n,) / (U · n,) f64: per-lane (or per-tile) partial sums of A and g.
+        self.A_part = ti.field(ti.f64, shape=self.n_pairs * n_part)
+        self.g_part = ti.field(ti.f64, shape=U * n_part)
+        #: the tiled sums' scratch where they run in one thread (not CUDA): one tile, f32.
+        self._tile_J = ti.field(ti.f32, shape=NE_CHUNK * (U | 1))
+        self._tile_w = ti.field(ti.f32, shape=NE_CHUNK)
+        self._tile_r = ti.field(ti.f32, shape=NE_CHUNK)
         self.delta = ti.field(ti.f64, shape=U)
         #: 0-D f64: λ, E(x_cur), E(x_trial); i32: the solve succeeded, steps accepted.
         self.lam = ti.field(ti.f64, shape=())
@@ -495,9 +517,6 @@ class BodyFitter:
         self.solve_flag = ti.field(ti.i32, shape=())
         #: the normal equations are solved by one thread block (CUDA) instead of one thread.
         self.block_solve = block_solve_available() if block_solve is None else bool(block_solve)
-        #: the normal equations in (entry, lane) partial sums (the GPU's layout, default on CUDA)
-        #: or by entry down contiguous rows (the CPU's); the same sums either way.
-        self._lane_sums = block_solve_available() if lane_sums is None else bool(lane_sums)
         self.accepted = ti.field(ti.i32, shape=())
         self._lane_e = ti.field(ti.f64, shape=_LANES)
         #: (U + 9,) f64: x_cur, E, accepted steps (, ``track``: keypoint error px, ``stats``) —
@@ -1507,7 +1526,13 @@ class BodyFitter:
         U = ti.static(self.U)
         L = ti.static(NE_LANES)
         n_live = n_pts + (R - P)
-        if ti.static(not self._lane_sums):
+        if ti.static(self._ne_mode == "tiled"):
+            BD = ti.static(NE_BLOCK if block_solve_available() else 1)
+            ti_tiled_normal_equations(BD, NE_CHUNK, self._ne_tiles, self.n_pairs, U, self.pair_a, self.pair_b,
+                                      self.active, self.wgt, self.jac, self.res, self.A_part, self.g_part, self.A,
+                                      self.g, n_pts, P - n_pts, n_live, self.cur, R, self._tile_J, self._tile_w,
+                                      self._tile_r)
+        elif ti.static(self._ne_mode == "entry"):
             for p in range(self.n_pairs):
                 ro = self.cur[None] * R
                 jo = self.cur[None] * U

@@ -519,6 +519,123 @@ def ti_lane_partial_sums(n_pairs: ti.template(), U: ti.template(), L: ti.templat
         g_part[t] = acc
 
 
+def tiled_partials(R: int, chunk: int) -> int:
+    """Row chunks (thread blocks) of ``ti_tiled_normal_equations`` over at most R live rows."""
+    return (int(R) + int(chunk) - 1) // int(chunk)
+
+
+@ti.func
+def _func_tile(t, BD: ti.template(), CH: ti.template(), U: ti.template(), n_pairs: ti.template(),
+               pair_a: ti.template(), pair_b: ti.template(), active: ti.template(), wgt: ti.template(),
+               jac: ti.template(), res: ti.template(), A_part: ti.template(), g_part: ti.template(),
+               n_first, gap, n_live, ro, jo, Js: ti.template(), ws: ti.template(), rs: ti.template()):
+    """One row chunk's partial sums by the BD threads of a block (see ``ti_tiled_normal_equations``)."""
+    U1 = ti.static(U | 1)                      # odd row stride: a warp's stores hit distinct banks
+    c = t // BD
+    tt = t % BD
+    first = c * CH
+    if first < n_live:                         # the same for every thread of the block
+        e = tt
+        while e < CH * U:                      # consecutive threads read consecutive rows
+            q = e // CH
+            k = e - q * CH
+            kk = first + k
+            v = 0.0
+            if kk < n_live:
+                r = kk
+                if kk >= n_first:
+                    r = kk + gap
+                v = jac[jo + q, r]
+            Js[k * U1 + q] = v
+            e += BD
+        k2 = tt
+        while k2 < CH:
+            kk = first + k2
+            w = 0.0
+            rv = 0.0
+            if kk < n_live:
+                r = kk
+                if kk >= n_first:
+                    r = kk + gap
+                w = wgt[ro + r]
+                rv = res[ro + r]
+            ws[k2] = w
+            rs[k2] = rv
+            k2 += BD
+        _sync(BD)
+        p = tt
+        while p < n_pairs:
+            a = pair_a[p]
+            b = pair_b[p]
+            acc = ti.cast(0.0, ti.f64)
+            if active[a] != 0 and active[b] != 0:
+                for k in range(CH):
+                    acc += ti.cast(ws[k] * Js[k * U1 + a] * Js[k * U1 + b], ti.f64)
+            A_part[c * n_pairs + p] = acc
+            p += BD
+        a2 = tt
+        while a2 < U:
+            acc = ti.cast(0.0, ti.f64)
+            if active[a2] != 0:
+                for k in range(CH):
+                    acc += ti.cast(ws[k] * Js[k * U1 + a2] * rs[k], ti.f64)
+            g_part[c * U + a2] = acc
+            a2 += BD
+        _sync(BD)
+
+
+@ti.func
+def ti_tiled_normal_equations(BD: ti.template(), CH: ti.template(), NCH: ti.template(), n_pairs: ti.template(),
+                              U: ti.template(), pair_a: ti.template(), pair_b: ti.template(),
+                              active: ti.template(), wgt: ti.template(), jac: ti.template(), res: ti.template(),
+                              A_part: ti.template(), g_part: ti.template(), A: ti.template(), g: ti.template(),
+                              n_first, gap, n_live, buf: ti.template(), R: ti.template(),
+                              Js_f: ti.template(), ws_f: ti.template(), rs_f: ti.template()):
+    """The normal equations A = JᵀWJ (U, U), g = JᵀWr (U,) in float64 by row tiles: a block of BD
+    threads copies CH live rows of the Jacobian (all U unknowns), their weights and residuals
+    into shared memory once, then each thread sums its entries over the tile, so each Jacobian
+    value is read from global memory once instead of once per entry it is in (``A_part``
+    (NCH · n_pairs,), ``g_part`` (NCH · U,) f64 hold a tile's sums); a second pass adds the
+    tiles. Rows, buffers and held unknowns as in ``ti_lane_partial_sums``; NCH ≥
+    ``tiled_partials(n_live, CH)``. With BD = 1 the tiles run one after another in the scratch
+    fields ``Js_f`` (CH · (U | 1),), ``ws_f``, ``rs_f`` (CH,) f32 on any backend (the CPU tests
+    check it so); with BD > 1 (CUDA) in each block's shared memory. Two top-level loops."""
+    U1 = ti.static(U | 1)
+    if ti.static(BD > 1):
+        ti.loop_config(block_dim=BD)
+    else:
+        ti.loop_config(serialize=True)
+    for t in range(NCH * BD):
+        ro = 0
+        if ti.static(_given(buf)):
+            ro = buf[None]
+        jo = ro * U
+        ro = ro * R
+        if ti.static(BD > 1):
+            Js = ti.simt.block.SharedArray((CH * U1,), ti.f32)
+            ws = ti.simt.block.SharedArray((CH,), ti.f32)
+            rs = ti.simt.block.SharedArray((CH,), ti.f32)
+            _func_tile(t, BD, CH, U, n_pairs, pair_a, pair_b, active, wgt, jac, res, A_part, g_part,
+                       n_first, gap, n_live, ro, jo, Js, ws, rs)
+        else:
+            _func_tile(t, BD, CH, U, n_pairs, pair_a, pair_b, active, wgt, jac, res, A_part, g_part,
+                       n_first, gap, n_live, ro, jo, Js_f, ws_f, rs_f)
+    n_tiles = (n_live + CH - 1) // CH
+    for p in range(n_pairs + U):
+        if p < n_pairs:
+            acc = ti.cast(0.0, ti.f64)
+            for c in range(n_tiles):
+                acc += A_part[c * n_pairs + p]
+            A[pair_a[p], pair_b[p]] = acc
+            A[pair_b[p], pair_a[p]] = acc
+        else:
+            a = p - n_pairs
+            acc = ti.cast(0.0, ti.f64)
+            for c in range(n_tiles):
+                acc += g_part[c * U + a]
+            g[a] = acc
+
+
 def np_masked_cholesky_solve(A, g, active, lam, floor, eps):
     """Twin of ``ti_masked_cholesky_solve`` (float64 numpy): (δ (U,), ok)."""
     A = np.asarray(A, np.float64)

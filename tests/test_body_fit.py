@@ -416,11 +416,12 @@ def test_pose_templates_reach_their_targets_inside_the_limits(fitter, model):
                     assert cos >= np.cos(np.radians(POSE_AIM_DEG)), (name, side, a, b, cos)
 
 
-@pytest.mark.parametrize("lanes", [False, True])
-def test_normal_equations_match_numpy(scenes, fitter, model, lanes):
+@pytest.mark.parametrize("mode", ["entry", "lanes", "tiled"])
+def test_normal_equations_match_numpy(scenes, fitter, model, mode):
     """JᵀWJ and JᵀWr over the live rows (the points, then the rows from P_cap on) against float64
-    numpy from the rows, in the per-entry layout (the CPU's) and the lane partial sums (CUDA's)."""
-    fit = fitter if lanes == fitter._lane_sums else BodyFitter(model, H, W, FAST, lane_sums=lanes)
+    numpy from the rows, per entry (the CPU's), by lane partial sums, and by row tiles (CUDA's;
+    on the CPU its tiles run one after another in one thread)."""
+    fit = fitter if mode == fitter._ne_mode else BodyFitter(model, H, W, FAST, normal_equations=mode)
     seq, fr, _ = scenes["rest"]
     f = _frame(seq, fr, with_mask=True)
     fit.prepare(f, use_mask=True)
