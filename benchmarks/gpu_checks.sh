@@ -72,11 +72,12 @@ grep -v -E "$F" "$OUT/bench_pipeline_shared.txt" | tail -14
 fi
 
 if want memory; then
+# (each run compiles the kernels of a first frame, ~50 s on an H100: 80 s was too short)
 step "where the GPU memory goes (0.35 GB pool; module loading lazy, then eager)"
-CUDA_MODULE_LOADING=LAZY timeout $(lim 80) python3 benchmarks/probe_gpu_memory.py --seq "$SEQ" \
+CUDA_MODULE_LOADING=LAZY timeout $(lim 160) python3 benchmarks/probe_gpu_memory.py --seq "$SEQ" \
   > "$OUT/memory_lazy.txt" 2>&1
 grep -E "^\||^CUDA" "$OUT/memory_lazy.txt"
-CUDA_MODULE_LOADING=EAGER timeout $(lim 80) python3 benchmarks/probe_gpu_memory.py --seq "$SEQ" \
+want memory_eager && CUDA_MODULE_LOADING=EAGER timeout $(lim 160) python3 benchmarks/probe_gpu_memory.py --seq "$SEQ" \
   > "$OUT/memory_eager.txt" 2>&1
 grep -E "^\||^CUDA" "$OUT/memory_eager.txt"
 fi

@@ -84,7 +84,7 @@ from tifusion.fields.frame import PIXEL_SURFEL
 from .body_prior import pose_prior_arrays
 from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
                              ti_lane_partial_sums, ti_masked_cholesky_solve, ti_tiled_normal_equations,
-                             tiled_partials)
+                             tiled_normal_equations_works, tiled_partials)
 from .geometry import ti_so3_left_jacobian
 from .knn import BodyKNN, KNNOutputs, KNNOptions, NearestPoint
 from .lbs import pose_from_vector, ti_pose_from_vector
@@ -497,6 +497,9 @@ class BodyFitter:
                 "lanes" if lane_sums else "entry")
         if normal_equations not in ("entry", "lanes", "tiled"):
             raise ValueError(f"BodyFitter: normal_equations must be entry, lanes or tiled, not {normal_equations!r}")
+        if normal_equations == "tiled" and block_solve_available() and not tiled_normal_equations_works(
+                U, NE_BLOCK, NE_CHUNK):
+            normal_equations = "lanes"                 # (logged by the check)
         self._ne_mode = normal_equations
         self._lane_sums = normal_equations == "lanes"
         self._ne_tiles = tiled_partials(R, NE_CHUNK)

@@ -636,6 +636,75 @@ def ti_tiled_normal_equations(BD: ti.template(), CH: ti.template(), NCH: ti.temp
             g[a] = acc
 
 
+_TILED_VERIFIED: dict = {}
+
+
+def tiled_normal_equations_works(U: int, BD: int, CH: int) -> bool:
+    """On CUDA, form the normal equations of a seeded system (U unknowns, some held, 3.5 tiles of
+    CH rows, a gap in the rows) with ``ti_tiled_normal_equations`` by BD-thread blocks and compare
+    them with float64 numpy (1e-5 relative): the body fit calls it once before it uses the tiled
+    sums and falls back to the lane sums (with a logged warning) when it fails. True off CUDA
+    (there the tiles run in one thread, as the tests check). Cached per size and runtime."""
+    import logging
+
+    key = (int(U), int(BD), int(CH), id(_ti_impl.get_runtime().prog))
+    if key in _TILED_VERIFIED:
+        return _TILED_VERIFIED[key]
+    ok, why = True, "not on CUDA"
+    if block_solve_available():
+        try:
+            ok, why = _check_tiled(int(U), int(BD), int(CH))
+        except Exception as exc:          # a compile or launch failure: fall back
+            ok, why = False, f"{type(exc).__name__}: {exc}"
+        if not ok:
+            logging.getLogger("tifusion").warning("the tiled normal equations failed their check at %d unknowns "
+                                                  "(%s): the body fit uses the lane sums", U, why)
+    _TILED_VERIFIED[key] = ok
+    return ok
+
+
+def _check_tiled(U: int, BD: int, CH: int) -> tuple:
+    n_first, gap = 2 * CH - 3, 5
+    n_live = 3 * CH + CH // 2
+    R = n_live + gap
+    NCH = tiled_partials(n_live, CH)
+    pa, pb = np.triu_indices(U)
+    n_pairs = int(pa.size)
+    f = {name: ti.field(dt, shape=n) for name, dt, n in (
+        ("wgt", ti.f32, R), ("res", ti.f32, R), ("active", ti.i32, U), ("pair_a", ti.i32, n_pairs),
+        ("pair_b", ti.i32, n_pairs), ("A_part", ti.f64, NCH * n_pairs), ("g_part", ti.f64, NCH * U),
+        ("g", ti.f64, U), ("s", ti.f32, CH * (U | 1)), ("sw", ti.f32, CH), ("sr", ti.f32, CH))}
+    jac = ti.field(ti.f32, shape=(U, R))
+    A = ti.field(ti.f64, shape=(U, U))
+
+    @ti.kernel
+    def run():
+        ti_tiled_normal_equations(BD, CH, NCH, n_pairs, U, f["pair_a"], f["pair_b"], f["active"], f["wgt"], jac,
+                                  f["res"], f["A_part"], f["g_part"], A, f["g"], n_first, gap, n_live, None, R,
+                                  f["s"], f["sw"], f["sr"])
+
+    rng = np.random.default_rng(U)
+    J = rng.normal(size=(U, R)).astype(np.float32)
+    w = rng.uniform(0.0, 1.0, R).astype(np.float32)
+    r = rng.normal(size=R).astype(np.float32)
+    act = (rng.random(U) > 0.3).astype(np.int32)
+    for name, v in (("wgt", w), ("res", r), ("active", act), ("pair_a", pa.astype(np.int32)),
+                    ("pair_b", pb.astype(np.int32))):
+        f[name].from_numpy(v)
+    jac.from_numpy(J)
+    run()
+    live = np.r_[np.arange(n_first), np.arange(n_first + gap, n_live + gap)]
+    J64 = J[:, live].astype(np.float64) * act[:, None]
+    w64 = w[live].astype(np.float64)
+    A_ref = (J64 * w64) @ J64.T
+    g_ref = (J64 * w64) @ r[live].astype(np.float64)
+    eA = float(np.abs(A.to_numpy() - A_ref).max() / np.abs(A_ref).max())
+    eg = float(np.abs(f["g"].to_numpy() - g_ref).max() / np.abs(g_ref).max())
+    if not (eA <= 1e-5 and eg <= 1e-5):
+        return False, f"relative error A {eA:.3g}, g {eg:.3g}"
+    return True, "agrees with numpy"
+
+
 def np_masked_cholesky_solve(A, g, active, lam, floor, eps):
     """Twin of ``ti_masked_cholesky_solve`` (float64 numpy): (δ (U,), ok)."""
     A = np.asarray(A, np.float64)

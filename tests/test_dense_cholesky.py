@@ -201,3 +201,15 @@ def test_compact_solve_everything_held(compact_rigs):
 def test_compact_solve_fits_the_shared_memory_at_the_body_size():
     """The built-in body's 106 unknowns take the shared path (48 KiB of static shared memory)."""
     assert compact_solve_shared_bytes(106) <= 48 * 1024 < compact_solve_shared_bytes(108)
+
+
+def test_tiled_normal_equations_self_check():
+    """The body fit's runtime check of the tiled normal equations passes: on CUDA by the blocks
+    it uses (256 threads, 32-row tiles) against numpy; off CUDA it is not run (True), and its
+    comparison itself is run here with the tiles in one thread (held unknowns, a gap in the rows,
+    a partial last tile)."""
+    from tifusion.solvers.dense_cholesky import _check_tiled, tiled_normal_equations_works
+
+    assert tiled_normal_equations_works(106, 256, 32)
+    assert _check_tiled(106, 1, 32) == (True, "agrees with numpy")
+    assert _check_tiled(7, 1, 16)[0]
