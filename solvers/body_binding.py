@@ -75,6 +75,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from taichi.lang import impl as _ti_impl
 
 from tifusion.fields.graph import NODE_NEIGHBOURS
 
@@ -340,6 +341,10 @@ class BodyBinder:
         # Exact 4-NN of surfels among the posed body vertices (the thesis' 12.5 cm flag of BodyKNN
         # is overwritten by the surface-distance rule).
         self.knn = BodyKNN(n, options=KNNOptions())
+        #: bind a frame's appended surfels by an exhaustive scan of the body vertices (one launch,
+        #: no grid build: a GPU's default) when they fit ``BodyKNN.scan_fits``, else by the grid;
+        #: the same neighbours either way.
+        self.exhaustive = _ti_impl.current_cfg().arch == ti.cuda
         #: GeodesicSampling of the current shape (host), set by ``prepare``.
         self.sampling: GeodesicSampling | None = None
 
@@ -403,16 +408,24 @@ class BodyBinder:
     def classify_and_bind(self, start: int = 0, count: int | None = None) -> None:
         """4 nearest posed body vertices, weights, surface distance and on-body flag of surfel
         rows ``start..start+count-1`` (default: to the live count, a host read). Three launches
-        plus the KNN build; clobbers the surfels' ``scratch_*`` fields."""
+        (``exhaustive``: the vertex scan), else three plus the KNN grid's build; clobbers the
+        surfels' ``scratch_*`` fields."""
         start, count = self._surfel_range(start, count)
         opt = self.options.validate()
-        self.knn.build(self.body.vertices, self.num_vertices)
-        if count == 0:
-            return
         s = self.surfels
-        s.stage_positions("ref", start, count)
-        self.knn.query_range(s.scratch_pos, start, count, s.body_ids, s.body_weights, s.scratch_dist,
-                             s.scratch_flag)
+        if self.exhaustive and self.knn.scan_fits(count):
+            if count == 0:
+                return
+            s.stage_positions("ref", start, count)
+            self.knn.query_range_scan(self.body.vertices, self.num_vertices, s.scratch_pos, start, count, s.body_ids,
+                                      s.body_weights, s.scratch_dist, s.scratch_flag)
+        else:
+            self.knn.build(self.body.vertices, self.num_vertices)
+            if count == 0:
+                return
+            s.stage_positions("ref", start, count)
+            self.knn.query_range(s.scratch_pos, start, count, s.body_ids, s.body_weights, s.scratch_dist,
+                                 s.scratch_flag)
         self._kernel_classify(start, count, float(opt.on_body_threshold))
 
     def initialise_graph(self, start: int = 0, count: int | None = None, node_init=None) -> tuple:

@@ -307,9 +307,43 @@ class BodyKNN:
         self.split_d2 = ti.Vector.field(K_NEIGHBOURS, ti.f32, shape=slots, layout=ti.Layout.SOA)
         self.split_index = ti.Vector.field(K_NEIGHBOURS, ti.i32, shape=slots, layout=ti.Layout.SOA)
 
+        #: points per thread of ``query_range_scan`` (its (query, chunk) candidates use the
+        #: cell-parallel scratch: at most 27 chunks a query).
+        self.scan_chunk = max(-(-int(point_capacity) // self._cells_near), 1)
+        self.point_capacity = int(point_capacity)
+
     def build(self, points: ti.Field, n: int, cell_size: float | None = None) -> None:
         """Bin the first ``n`` points of ``points`` (vec3 f32 field, metres); see PointHashGrid.build."""
         self.grid.build(points, n, cell_size)
+
+    def scan_fits(self, count: int) -> bool:
+        """True when ``query_range_scan`` takes ``count`` queries in one call."""
+        return 0 <= int(count) <= self.cell_parallel_capacity
+
+    def query_range_scan(self, points: ti.Field, n: int, queries: ti.Field, start: int, count: int,
+                         indices: ti.Field, weights: ti.Field, distances: ti.Field, on_body: ti.Field) -> None:
+        """``query_range`` by an exhaustive scan of the first ``n`` of ``points`` (no grid: no
+        ``build``), the same results (the same float32 distances, ties by smaller index, the
+        same ``max_distance`` rule and weights). One launch: (query, chunk of ``scan_chunk``
+        points) threads keep their 4 best, then one thread per query merges its chunks' — on
+        a GPU cheaper than building the grid for the few hundred surfels a frame appends. At
+        most ``cell_parallel_capacity`` queries (``scan_fits``) and ``point_capacity`` points."""
+        start, count, n = int(start), int(count), int(n)
+        if start < 0 or count < 0 or not self.scan_fits(count):
+            raise ValueError(f"BodyKNN.query_range_scan: rows {start}..{start + count}: at most "
+                             f"{self.cell_parallel_capacity} queries from row >= 0")
+        if not 0 <= n <= self.point_capacity:
+            raise ValueError(f"BodyKNN.query_range_scan: {n} points, capacity {self.point_capacity}")
+        end = start + count
+        for f in (queries, indices, weights, distances, on_body):
+            if end > f.shape[0]:
+                raise ValueError(f"BodyKNN.query_range_scan: rows {start}..{end} exceed a field ({f.shape[0]})")
+        if count == 0:
+            return
+        opt = self.options.validate()
+        max_d2 = math.inf if opt.max_distance is None else float(opt.max_distance) ** 2
+        self._kernel_scan_range(points, n, queries, start, count, max_d2, float(opt.on_body_threshold),
+                                indices, weights, distances, on_body)
 
     def query(self, queries: ti.Field, m: int, indices: ti.Field, weights: ti.Field,
               distances: ti.Field, on_body: ti.Field) -> None:
@@ -440,6 +474,38 @@ class BodyKNN:
         weights[i] = w
         distances[i] = d
         on_body[i] = 1 if (best_i[0] >= 0 and d[0] < on_body_threshold) else 0
+
+    @ti.kernel
+    def _kernel_scan_range(self, points: ti.template(), n: ti.i32, queries: ti.template(), start: ti.i32,
+                           count: ti.i32, max_d2: ti.f32, on_body_threshold: ti.f32, indices: ti.template(),
+                           weights: ti.template(), distances: ti.template(), on_body: ti.template()):
+        CH = ti.static(self.scan_chunk)
+        NC = ti.static(self._cells_near)
+        n_chunks = (n + CH - 1) // CH
+        # chunk-major: the threads of a warp take adjacent queries and read the same points
+        for t in range(count * n_chunks):
+            c = t // count
+            qi = t - c * count
+            q = queries[start + qi]
+            best_d2 = ti.Vector([max_d2] * K_NEIGHBOURS, dt=ti.f32)
+            best_i = ti.Vector([-1] * K_NEIGHBOURS, dt=ti.i32)
+            for j in range(c * CH, ti.min(c * CH + CH, n)):
+                diff = points[j] - q
+                d2 = diff.dot(diff)
+                if d2 <= best_d2[K_NEIGHBOURS - 1]:
+                    _func_insert(best_d2, best_i, d2, j)
+            self.split_d2[qi * NC + c] = best_d2
+            self.split_index[qi * NC + c] = best_i
+        for qi in range(count):
+            best_d2 = ti.Vector([max_d2] * K_NEIGHBOURS, dt=ti.f32)
+            best_i = ti.Vector([-1] * K_NEIGHBOURS, dt=ti.i32)
+            for c in range(n_chunks):
+                cd = self.split_d2[qi * NC + c]
+                ci = self.split_index[qi * NC + c]
+                for k in ti.static(range(K_NEIGHBOURS)):
+                    if ci[k] >= 0 and cd[k] <= best_d2[K_NEIGHBOURS - 1]:
+                        _func_insert(best_d2, best_i, cd[k], ci[k])
+            self._func_write(start + qi, best_d2, best_i, on_body_threshold, indices, weights, distances, on_body)
 
     @ti.kernel
     def _kernel_query(self, queries: ti.template(), start: ti.i32, count: ti.i32, max_rings: ti.i32,

@@ -404,10 +404,13 @@ def test_node_edges(rig):
                 assert got[k, e] == -1.0
 
 
-def test_classify_row_range(rig):
+@pytest.mark.parametrize("exhaustive", [False, True])
+def test_classify_row_range(rig, exhaustive):
     """classify_and_bind writes only rows start..start+count-1 (runs last: it changes the
-    surfels, not the module's snapshots)."""
+    surfels, not the module's snapshots), by the KNN grid and by the exhaustive vertex scan (a
+    GPU's per-frame path), with the same results as the grid bind of ``initialise``."""
     surfels, binder, s0 = rig["surfels"], rig["binder"], rig["s"]
+    binder.exhaustive = exhaustive
     d = surfels.to_numpy()
     d.pop("count")
     d["body_ids"] = np.full_like(d["body_ids"], -7)

@@ -277,6 +277,50 @@ def test_query_range_matches_full_and_leaves_rest(rig, kernel, rng_seed):
         rig["knn"].query_range(rig["queries"], QUERY_CAP - 10, 11, *out.fields())
 
 
+@pytest.mark.parametrize("max_distance", [None, 0.05])
+def test_scan_matches_grid_and_reference(rig, rng_seed, max_distance):
+    """The exhaustive scan (the GPU binder's per-frame path): exactly the grid query's results on
+    a row range (the same float32 distances and ties), cKDTree's neighbours, other rows left."""
+    rng = np.random.default_rng(rng_seed + 20)
+    p = sphere_points(6890, radius=0.4)
+    q = sphere_shell_queries(3000, rng, 0.4, -0.05, 0.3)
+    o = KNNOptions(max_distance=max_distance, cell_parallel_max=0)
+    full = run(rig, p, q, o)
+    knn, out = rig["knn"], rig["out"]
+    sentinel = {"idx": np.full((3000, 4), -7, np.int32), "weights": np.full((3000, 4), 7.0, np.float32),
+                "dist": np.full((3000, 4), -7.0, np.float32), "on_body": np.full(3000, 7, np.int32)}
+    out.from_numpy(sentinel)
+    start, count = 321, 2500
+    knn.query_range_scan(rig["points"], len(p), rig["queries"], start, count, *out.fields())
+    got = out.to_numpy(3000)
+    inside = np.zeros(3000, bool)
+    inside[start:start + count] = True
+    for key in ("idx", "weights", "dist", "on_body"):
+        np.testing.assert_array_equal(got[key][inside], full[key][inside])
+        np.testing.assert_array_equal(got[key][~inside], sentinel[key][~inside])
+    assert_knn_matches({k: v[inside] for k, v in got.items()}, p, q[inside], max_distance=max_distance)
+
+
+def test_scan_small_and_refused(rig):
+    """Fewer points than 4: padding slots, as the grid reports them; too many queries or points:
+    a clear error."""
+    p = np.float32([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    q = np.float32([[0.02, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    _write(rig["points"], p)
+    _write(rig["queries"], q)
+    knn, out = rig["knn"], rig["out"]
+    knn.options = KNNOptions()
+    knn.query_range_scan(rig["points"], 2, rig["queries"], 0, 2, *out.fields())
+    got = out.to_numpy(2)
+    np.testing.assert_array_equal(got["idx"], [[0, 1, -1, -1], [1, 0, -1, -1]])
+    assert np.all(np.isinf(got["dist"][:, 2:])) and np.all(got["weights"][:, 2:] == 0.0)
+    np.testing.assert_array_equal(got["on_body"], [1, 0])
+    with pytest.raises(ValueError, match="queries"):
+        knn.query_range_scan(rig["points"], 2, rig["queries"], 0, knn.cell_parallel_capacity + 1, *out.fields())
+    with pytest.raises(ValueError, match="points"):
+        knn.query_range_scan(rig["points"], POINT_CAP + 1, rig["queries"], 0, 2, *out.fields())
+
+
 def _check_grid_structure(g, p):
     """Ranges tile [0, count), sorted_index is a permutation, each point sits in its cell."""
     n = len(p)
