@@ -45,26 +45,40 @@ def block_solve_works(n: int) -> bool:
     """On CUDA, solve two seeded systems of ``n`` unknowns (SPD with held unknowns, and an
     indefinite one) with ``ti_block_masked_cholesky_solve`` and compare with the float64 numpy
     twin; True when both agree (1e-8 relative). The body solvers call it once per size before
-    they use the block solve and fall back to the one-thread solve (with a logged warning) when
-    it fails, so a device or compiler that handles block barriers differently costs speed, not
-    correctness. False off CUDA. Cached per size and runtime."""
+    they use the block solve (so before their kernels compile). When the shared-memory path fails
+    (a device whose static shared memory is smaller, say) the global path is checked and taken
+    (``SHARED_MAX_UNKNOWNS`` set to 0); when that fails too the solvers fall back to the
+    one-thread solve — each with a logged warning — so a device or compiler that handles block
+    barriers differently costs speed, not correctness. False off CUDA. Cached per size and
+    runtime."""
     import logging
 
+    global SHARED_MAX_UNKNOWNS
     key = (int(n), id(_ti_impl.get_runtime().prog))
     if key in _BLOCK_VERIFIED:
         return _BLOCK_VERIFIED[key]
     ok = False
     why = "not on CUDA"
+    log = logging.getLogger("tifusion")
     if block_solve_available():
-        try:
-            ok, why = _check_block_solve(int(n))
-        except Exception as exc:          # a compile or launch failure: fall back
-            ok, why = False, f"{type(exc).__name__}: {exc}"
+        ok, why = _try_check(int(n))
+        if not ok and int(n) <= SHARED_MAX_UNKNOWNS:
+            log.warning("the one-block Cholesky solve's shared-memory path failed its check at %d unknowns (%s): "
+                        "the global-memory path is used", n, why)
+            SHARED_MAX_UNKNOWNS = 0
+            ok, why = _try_check(int(n))
     if not ok and block_solve_available():
-        logging.getLogger("tifusion").warning("the one-block Cholesky solve failed its check at %d unknowns "
-                                              "(%s): the body solvers use the one-thread solve", n, why)
+        log.warning("the one-block Cholesky solve failed its check at %d unknowns (%s): the body solvers use the "
+                    "one-thread solve", n, why)
     _BLOCK_VERIFIED[key] = ok
     return ok
+
+
+def _try_check(n: int) -> tuple:
+    try:
+        return _check_block_solve(n)
+    except Exception as exc:              # a compile or launch failure: fall back
+        return False, f"{type(exc).__name__}: {exc}"
 
 
 def _check_block_solve(n: int) -> tuple:

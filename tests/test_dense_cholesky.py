@@ -213,3 +213,25 @@ def test_tiled_normal_equations_self_check():
     assert tiled_normal_equations_works(106, 256, 32)
     assert _check_tiled(106, 1, 32) == (True, "agrees with numpy")
     assert _check_tiled(7, 1, 16)[0]
+
+
+def test_block_solve_check_falls_back_to_the_global_path(monkeypatch):
+    """A shared-memory path that fails its check makes the check take the global path (and
+    pass when that agrees); when both fail the solvers are told to use the one-thread solve."""
+    import tifusion.solvers.dense_cholesky as dc
+
+    calls = []
+
+    def fake_check(n):
+        calls.append(dc.SHARED_MAX_UNKNOWNS)
+        return (dc.SHARED_MAX_UNKNOWNS == 0), "fake"
+
+    monkeypatch.setattr(dc, "block_solve_available", lambda: True)
+    monkeypatch.setattr(dc, "_check_block_solve", fake_check)
+    monkeypatch.setattr(dc, "_BLOCK_VERIFIED", {})
+    monkeypatch.setattr(dc, "SHARED_MAX_UNKNOWNS", dc.SHARED_LIMIT)
+    assert dc.block_solve_works(50) is True
+    assert calls == [dc.SHARED_LIMIT, 0] and dc.SHARED_MAX_UNKNOWNS == 0
+    monkeypatch.setattr(dc, "_check_block_solve", lambda n: (False, "fake"))
+    monkeypatch.setattr(dc, "_BLOCK_VERIFIED", {})
+    assert dc.block_solve_works(50) is False
