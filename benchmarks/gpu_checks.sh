@@ -57,6 +57,16 @@ timeout $(lim 240) python3 benchmarks/bench_pipeline.py --arch cuda \
 grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
 fi
 
+# BASE_SITE=DIR: a site folder with another build of the package installed (e.g. the previous
+# commit's: git archive COMMIT | tar -x -C base, then pip install --no-deps --target DIR base),
+# benchmarked by this tree's bench_pipeline.py in the same call: the baseline of the changes
+if [ -n "${BASE_SITE:-}" ] && want baseline; then
+step "the same with the baseline build in $BASE_SITE"
+PYTHONPATH="$BASE_SITE:${PYTHONPATH:-}" timeout $(lim 150) python3 -P benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_baseline.json" > "$OUT/bench_pipeline_baseline.txt" 2>&1
+grep -v -E "$F" "$OUT/bench_pipeline_baseline.txt" | tail -16
+fi
+
 if want unfused; then
 step "the same with the body's LM iteration as ten launches (TIFUSION_BODY_FUSED=0, the baseline)"
 TIFUSION_BODY_FUSED=0 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
