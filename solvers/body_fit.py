@@ -501,7 +501,6 @@ class BodyFitter:
                 U, NE_BLOCK, NE_CHUNK):
             normal_equations = "lanes"                 # (logged by the check)
         self._ne_mode = normal_equations
-        self._lane_sums = normal_equations == "lanes"
         self._ne_tiles = tiled_partials(R, NE_CHUNK)
         n_part = max(NE_LANES, self._ne_tiles)
         #: (U(U+1)/2 · n,) / (U · n,) f64: per-lane (or per-tile) partial sums of A and g.
@@ -1654,12 +1653,7 @@ class BodyFitter:
         step's acceptance — each stage the same code as the separate kernels', as this kernel's
         tasks. The point count and the keypoint scale (mean depth / f) come from ``prepare``'s
         fields, not the host."""
-        # (in float64, then rounded, as the host computes them for the separate kernels)
-        n_pts = ti.min(self.n_points[None], self.P_cap)
-        c_d2b = ti.cast(w_d2b / ti.max(ti.cast(n_pts, ti.f64), 1.0), ti.f32)
-        kp_scale64 = ti.cast(self.stats[None][2], ti.f64) / ti.cast(frame.intrinsics[None][0], ti.f64)
-        sc = ti.Vector([sigma, ti.cast(kp_sigma_px * kp_scale64, ti.f32), ti.cast(kp_scale64, ti.f32), kp_on,
-                        occlusion])
+        n_pts, c_d2b, sc = self._func_fused_scalars(frame, w_d2b, sigma, kp_sigma_px, kp_on, occlusion)
         self._func_reweight(c_d2b, c_b2d, sigma)
         self._func_normal_equations(n_pts)
         if ti.static(self.block_solve):
@@ -1672,6 +1666,18 @@ class BodyFitter:
                         c_shape, 1, ti.static(1 if rigid else 0), 1, c_kpd, sc)
         self._func_accept()
 
+    @ti.func
+    def _func_fused_scalars(self, frame: ti.template(), w_d2b, sigma, kp_sigma_px, kp_on, occlusion):
+        """The one-launch kernels' point count, data → body weight c_d2b and the 5 scales of
+        ``scales``, from ``prepare``'s fields (in float64, then rounded, as the host computes
+        them for the separate kernels)."""
+        n_pts = ti.min(self.n_points[None], self.P_cap)
+        c_d2b = ti.cast(w_d2b / ti.max(ti.cast(n_pts, ti.f64), 1.0), ti.f32)
+        kp_scale64 = ti.cast(self.stats[None][2], ti.f64) / ti.cast(frame.intrinsics[None][0], ti.f64)
+        sc = ti.Vector([sigma, ti.cast(kp_sigma_px * kp_scale64, ti.f32), ti.cast(kp_scale64, ti.f32), kp_on,
+                        occlusion])
+        return n_pts, c_d2b, sc
+
     @ti.kernel
     def _kernel_eval_current(self, body: ti.template(), frame: ti.template(), rigid: ti.template(),
                              n_vertices: ti.i32, w_d2b: ti.f64, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32,
@@ -1679,11 +1685,7 @@ class BodyFitter:
                              kp_sigma_px: ti.f64, kp_on: ti.f32, occlusion: ti.f32):
         """A stage's first evaluation in one launch (``_kernel_iterate``'s companion): the body
         at x_cur with its Jacobians, nearest vertices and its rows into the current buffer."""
-        n_pts = ti.min(self.n_points[None], self.P_cap)
-        c_d2b = ti.cast(w_d2b / ti.max(ti.cast(n_pts, ti.f64), 1.0), ti.f32)
-        kp_scale64 = ti.cast(self.stats[None][2], ti.f64) / ti.cast(frame.intrinsics[None][0], ti.f64)
-        sc = ti.Vector([sigma, ti.cast(kp_sigma_px * kp_scale64, ti.f32), ti.cast(kp_scale64, ti.f32), kp_on,
-                        occlusion])
+        n_pts, c_d2b, sc = self._func_fused_scalars(frame, w_d2b, sigma, kp_sigma_px, kp_on, occlusion)
         ti_pose_from_vector(body, self.x_cur, ti.static(not rigid))
         self.nearest.func_query(body.vertices, n_vertices, self.points, n_pts, self.knn_out.indices)
         self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,

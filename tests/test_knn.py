@@ -251,14 +251,19 @@ def test_tiny_point_sets(n, rng_seed):
         assert_knn_matches(res, p, q)
 
 
+def _sentinel(n):
+    """Output rows no query may write: a ``KNNOutputs.to_numpy`` dict of impossible values."""
+    return {"idx": np.full((n, 4), -7, np.int32), "weights": np.full((n, 4), 7.0, np.float32),
+            "dist": np.full((n, 4), -7.0, np.float32), "on_body": np.full(n, 7, np.int32)}
+
+
 def test_query_range_matches_full_and_leaves_rest(rig, kernel, rng_seed):
     rng = np.random.default_rng(rng_seed + 10)
     p = sphere_points(6890, radius=0.4)
     q = sphere_shell_queries(5000, rng, 0.4, -0.05, 0.2)
     full = run(rig, p, q, opts(kernel))
     out = rig["out"]
-    sentinel = {"idx": np.full((5000, 4), -7, np.int32), "weights": np.full((5000, 4), 7.0, np.float32),
-                "dist": np.full((5000, 4), -7.0, np.float32), "on_body": np.full(5000, 7, np.int32)}
+    sentinel = _sentinel(5000)
     out.from_numpy(sentinel)
     start, count = 1234, 100
     rig["knn"].query_range(rig["queries"], start, count, *out.fields())
@@ -287,8 +292,7 @@ def test_scan_matches_grid_and_reference(rig, rng_seed, max_distance):
     o = KNNOptions(max_distance=max_distance, cell_parallel_max=0)
     full = run(rig, p, q, o)
     knn, out = rig["knn"], rig["out"]
-    sentinel = {"idx": np.full((3000, 4), -7, np.int32), "weights": np.full((3000, 4), 7.0, np.float32),
-                "dist": np.full((3000, 4), -7.0, np.float32), "on_body": np.full(3000, 7, np.int32)}
+    sentinel = _sentinel(3000)
     out.from_numpy(sentinel)
     start, count = 321, 2500
     knn.query_range_scan(rig["points"], len(p), rig["queries"], start, count, *out.fields())
