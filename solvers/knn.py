@@ -140,6 +140,21 @@ class KNNOutputs:
 # ---------------------------------------------------------------------------- device helpers
 
 
+def _check_rows(what: str, queries, start, count, outputs) -> tuple:
+    """(start, count) as ints after checking rows start..start+count of ``queries`` and of every
+    output field exist; ValueError naming the call otherwise."""
+    start, count = int(start), int(count)
+    end = start + count
+    if start < 0 or count < 0:
+        raise ValueError(f"BodyKNN.{what}: start ({start}) and count ({count}) must be >= 0")
+    if end > queries.shape[0]:
+        raise ValueError(f"BodyKNN.{what}: rows {start}..{end} exceed the query field ({queries.shape[0]})")
+    for f in outputs:
+        if end > f.shape[0]:
+            raise ValueError(f"BodyKNN.{what}: rows {start}..{end} exceed an output field ({f.shape[0]})")
+    return start, count
+
+
 @ti.func
 def _func_before(d2_a, i_a, d2_b, i_b):
     """True when candidate (d2_a, i_a) ranks before (d2_b, i_b): nearer, or as near and smaller index."""
@@ -328,16 +343,12 @@ class BodyKNN:
         points) threads keep their 4 best, then one thread per query merges its chunks' — on
         a GPU cheaper than building the grid for the few hundred surfels a frame appends. At
         most ``cell_parallel_capacity`` queries (``scan_fits``) and ``point_capacity`` points."""
-        start, count, n = int(start), int(count), int(n)
-        if start < 0 or count < 0 or not self.scan_fits(count):
-            raise ValueError(f"BodyKNN.query_range_scan: rows {start}..{start + count}: at most "
-                             f"{self.cell_parallel_capacity} queries from row >= 0")
+        if int(count) > self.cell_parallel_capacity:
+            raise ValueError(f"BodyKNN.query_range_scan: {int(count)} queries, at most {self.cell_parallel_capacity}")
+        start, count = _check_rows("query_range_scan", queries, start, count, (indices, weights, distances, on_body))
+        n = int(n)
         if not 0 <= n <= self.point_capacity:
             raise ValueError(f"BodyKNN.query_range_scan: {n} points, capacity {self.point_capacity}")
-        end = start + count
-        for f in (queries, indices, weights, distances, on_body):
-            if end > f.shape[0]:
-                raise ValueError(f"BodyKNN.query_range_scan: rows {start}..{end} exceed a field ({f.shape[0]})")
         if count == 0:
             return
         opt = self.options.validate()
@@ -353,15 +364,7 @@ class BodyKNN:
     def query_range(self, queries: ti.Field, start: int, count: int, indices: ti.Field,
                     weights: ti.Field, distances: ti.Field, on_body: ti.Field) -> None:
         """KNN of ``queries[start:start+count]`` into the same rows; other rows are not written."""
-        start, count = int(start), int(count)
-        end = start + count
-        if start < 0 or count < 0:
-            raise ValueError(f"BodyKNN.query_range: start ({start}) and count ({count}) must be >= 0")
-        if end > queries.shape[0]:
-            raise ValueError(f"BodyKNN.query_range: rows {start}..{end} exceed the query field ({queries.shape[0]})")
-        for f in (indices, weights, distances, on_body):
-            if end > f.shape[0]:
-                raise ValueError(f"BodyKNN.query_range: rows {start}..{end} exceed an output field ({f.shape[0]})")
+        start, count = _check_rows("query_range", queries, start, count, (indices, weights, distances, on_body))
         if count == 0:
             return
         opt = self.options.validate()
