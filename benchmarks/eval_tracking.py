@@ -21,7 +21,9 @@ median distance of the final live surfels to the GT body mesh (mm; the garment a
 object sit off the body, so this includes their offsets), and "gt->model": the median distance
 from the last frame's GT surface samples (person and garment, ``gt.npz`` ``surface_points``) to
 the nearest live surfel (for "body-only": to the posed body mesh), which background surfels do
-not affect.
+not affect. With ``--work DIR`` the sequences stay there for the next run, and each run leaves
+``final_MOTION_MODE_WxH.npz`` in it: the final live surfels, the posed body vertices, the visible GT
+samples, and per frame the joint errors (T, K) cm, the tracked joints (T, K, 3) m and the status.
 """
 
 import argparse
@@ -211,7 +213,10 @@ def main(argv=None):
                               seq.intrinsics)
             gt_to_model = 1e3 * cKDTree(live).query(gt_pts)[0]
             np.savez_compressed(work / f"final_{motion}_{mode}_{w}x{h}.npz", live=live.astype(np.float32),
-                                body=body_vertices.astype(np.float32), gt_visible=gt_pts.astype(np.float32))
+                                body=body_vertices.astype(np.float32), gt_visible=gt_pts.astype(np.float32),
+                                joint_error_cm=err.astype(np.float32), frames=np.asarray(arr["frames"]),
+                                status=np.asarray(arr["status"]), joints=arr["joints"].astype(np.float32),
+                                joint_names=np.asarray(body.joint_names))
             core = np.array([not any(n.endswith(e) for e in END_JOINTS) for n in body.joint_names])
             ec = err[:, core]
             row = {"motion": motion, "mode": mode, "frames": int(len(idx)),

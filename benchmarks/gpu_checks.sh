@@ -22,9 +22,10 @@ F="Potential division|pcg.py|beta = g|den = delta|\^\^\^|^$|Warning|While compil
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 
 if want kernels; then
-step "one-block Cholesky (shared and global memory paths) and the exhaustive nearest point against numpy / cKDTree"
+step "one-block Cholesky (shared and global paths), the normal equations, the exhaustive nearest point and 4-NN scan against numpy / cKDTree"
 timeout $(lim 150) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda tests/test_dense_cholesky.py \
-  tests/test_knn.py tests/test_body_fit.py -k "block or nearest or fused" > "$OUT/tests_kernels.txt" 2>&1
+  tests/test_knn.py tests/test_body_fit.py -k "block or nearest or fused or normal_equations or compact or tiled or scan or exhaustive" \
+  > "$OUT/tests_kernels.txt" 2>&1
 tail -3 "$OUT/tests_kernels.txt"
 step "the same Cholesky tests with the shared-memory path off (TIFUSION_SHARED_CHOLESKY=0: the global path)"
 TIFUSION_SHARED_CHOLESKY=0 timeout $(lim 90) python3 -P -m pytest -q -x -p no:cacheprovider --arch cuda \
