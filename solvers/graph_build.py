@@ -228,13 +228,22 @@ def _func_outside_bound(grid: ti.template(), q, cc, r):
 @ti.func
 def _func_nearest_others(grid: ti.template(), q, self_index, max_d2):
     """The NODE_NEIGHBOURS nearest grid points to q other than ``self_index``, closer than
-    sqrt(max_d2) metres: indices (ivec8, nearest first, ties by smaller index, -1 padding).
+    sqrt(max_d2) metres: indices (ivec8, nearest first, ties by smaller index, -1 padding)."""
+    best_i, _ = ti_grid_nearest_k(grid, q, self_index, max_d2, NODE_NEIGHBOURS)
+    return best_i
+
+
+@ti.func
+def ti_grid_nearest_k(grid: ti.template(), q, self_index, max_d2, K: ti.template()):
+    """The K nearest grid points to q other than ``self_index`` (−1: none excluded), closer than
+    sqrt(max_d2) metres: (indices ivecK, nearest first, ties by smaller index, −1 padding; their
+    squared distances vecK f32, m², ``max_d2`` in the padding).
 
     Ring search: scan the cells at Chebyshev distance r = 0, 1, ... from q's cell (skipping cells
     whose box is farther than the current worst), and stop once nothing outside the rings can
-    beat the worst kept distance (which starts at max_d2).
+    beat the worst kept distance (which starts at max_d2) — or once the rings cover every
+    occupied cell, so an unbounded search (max_d2 huge) is exact too.
     """
-    K = ti.static(NODE_NEIGHBOURS)
     best_d2 = ti.Vector([max_d2] * K, dt=ti.f32)
     best_i = ti.Vector([-1] * K, dt=ti.i32)
     if grid.count[None] > 0:
@@ -278,7 +287,7 @@ def _func_nearest_others(grid: ti.template(), q, self_index, max_d2):
             if bound >= _NO_BOUND or (safe > 0.0 and best_d2[K - 1] < safe * safe):
                 done = 1
             r += 1
-    return best_i
+    return best_i, best_d2
 
 
 # ---------------------------------------------------------------------------- the builder

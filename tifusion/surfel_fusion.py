@@ -36,6 +36,7 @@ import taichi as ti
 
 from .config import Config
 from .solvers.dualquat import ti_dq_blend4, ti_dq_from_rt, ti_dq_identity, ti_dq_mul, ti_dq_normalize
+from .solvers.graph_build import ti_grid_nearest_k
 
 log = logging.getLogger("tifusion.fusion")
 
@@ -102,16 +103,23 @@ class BlendedNodeInit:
     dual-quaternion blend of the 4 nearest existing nodes (Gaussian weights, r_node), as
     SurfelWarp does, so surfels that gain the new node keep the warp they had.
 
-    Brute force over the existing nodes (at most a few thousand), run only for new nodes.
+    With ``grid`` (the ``GraphBuilder``'s node index, which holds exactly the nodes that existed
+    before the growth call while it samples) the 4 nearest come from its exact ring search;
+    without it, from a brute-force scan of the first ``count_before`` nodes — one thread's loop
+    over every node per new node, the slow path on a GPU. Ties go to the smaller node index
+    either way, so both give the same nodes.
     """
 
-    def __init__(self, graph, count_before):
+    def __init__(self, graph, count_before, grid=None):
         self.graph = graph
         #: () i32: nodes that existed before the growth call (the ones that may be blended).
         self.count_before = count_before
+        #: a ``PointHashGrid`` over those nodes' reference positions, or None.
+        self.grid = grid
+        self._by_grid = grid is not None
 
     @ti.func
-    def node_dq(self, position):
+    def _func_brute_nearest4(self, position):
         g = self.graph
         n = self.count_before[None]
         best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
@@ -126,6 +134,17 @@ class BlendedNodeInit:
                     if best_d[s] < best_d[s - 1]:
                         best_d[s], best_d[s - 1] = best_d[s - 1], best_d[s]
                         best_i[s], best_i[s - 1] = best_i[s - 1], best_i[s]
+        return best_i, best_d
+
+    @ti.func
+    def node_dq(self, position):
+        g = self.graph
+        best_i = ti.Vector([-1, -1, -1, -1])
+        best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
+        if ti.static(self._by_grid):
+            best_i, best_d = ti_grid_nearest_k(self.grid, position, -1, 1e30, 4)
+        else:
+            best_i, best_d = self._func_brute_nearest4(position)
         out = ti_dq_identity()
         if best_i[0] >= 0:
             r2 = g.node_radius[None] * g.node_radius[None]
@@ -277,7 +296,7 @@ class SurfelFusion:
         self._reinit = _Reinit()
         self._keep = ti.field(ti.i32, shape=c.capacity.surfels)
         self._count_before = ti.field(ti.i32, shape=())
-        self._node_init = BlendedNodeInit(self.graph, self._count_before)
+        self._node_init = BlendedNodeInit(self.graph, self._count_before, self.builder.knn.grid)
         self.solver = None
         try:
             from tifusion.solvers.warp_solver import WarpSolver
