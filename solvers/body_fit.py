@@ -125,6 +125,13 @@ _LANES = 256
 #: points of every candidate; the smallest whose points fit ``max_points`` is used).
 STRIDE_STEPS = (0, 1, 2, 3, 4, 5, 6, 7, 9, 11, 15, 19, 23, 31, 47, 63)
 _MIN_Z = 0.05          # metres: body points nearer the camera plane are not projected
+#: ``track_relax``: a joint whose seen fraction (``BodyFitter.joint_seen``) reaches this is not
+#: relaxed at all (about half of a segment's camera-facing side: a segment's samples face the
+#: camera at most about half of them).
+TRACK_SEEN_FULL = 0.25
+#: ``joint_seen``: a body sample counts as seen when the surface at its pixel lies within this
+#: of it along the pixel's normal, metres.
+TRACK_SEEN_GATE_M = 0.03
 
 
 @dataclasses.dataclass
@@ -202,6 +209,15 @@ class BodyFitOptions:
     """Unitless, in [0, 1.5]. ``track`` with the frame before the last: the warm start (and the
     temporal rows' target) is the last body moved on by this fraction of its last frame-to-frame
     motion (per joint, R = (R₁ R₀ᵀ)^a R₁; translation t₁ + a (t₁ − t₀)); 0 starts at the last body."""
+    track_relax: float = 0.0
+    """Unitless, in [0, 1]. ``track``'s temporal rows pull a joint the camera does not see
+    towards the relaxed pose (``RELAXED_POSE``): its target is the prediction turned a_j of the
+    way there (per joint R = (R_relaxed R_predᵀ)^a_j R_pred), a_j = a · max(0, 1 − s_j /
+    ``TRACK_SEEN_FULL``) with s_j the joint's seen fraction at the last frame's result
+    (``joint_seen``: the skinning weight of its body samples that face the camera over a person
+    pixel within ``TRACK_SEEN_GATE_M`` of the surface there, over that of all its samples). A
+    hidden foot or a hand behind the torso relaxes back over ~1/a frames instead of keeping
+    whatever it drifted to; a seen joint keeps the prediction. 0: off."""
     w_keypoint_depth: float = 0.0
     """Weight of the one-sided keypoint depth rows, m⁻² (0: off, the default): per seen BODY_25
     point (confidence ≥ ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z
@@ -236,6 +252,8 @@ class BodyFitOptions:
                 raise ValueError(f"BodyFitOptions.{name} must be finite and > 0, not {v!r}")
         if not (math.isfinite(self.track_prediction) and 0.0 <= self.track_prediction <= 1.5):
             raise ValueError(f"BodyFitOptions.track_prediction must be in [0, 1.5], not {self.track_prediction!r}")
+        if not (math.isfinite(self.track_relax) and 0.0 <= self.track_relax <= 1.0):
+            raise ValueError(f"BodyFitOptions.track_relax must be in [0, 1], not {self.track_relax!r}")
         for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_keypoints_fine", "w_joint_limit",
                      "w_small_rotation", "w_shape", "keypoint_min_confidence", "pelvis_behind",
                      "w_track_temporal", "occlusion_margin", "w_keypoint_depth", "keypoint_depth_margin"):
@@ -521,9 +539,14 @@ class BodyFitter:
         self.block_solve = block_solve_available() if block_solve is None else bool(block_solve)
         self.accepted = ti.field(ti.i32, shape=())
         self._lane_e = ti.field(ti.f64, shape=_LANES)
-        #: (U + 9,) f64: x_cur, E, accepted steps (, ``track``: keypoint error px, ``stats``) —
-        #: the one read per stage.
-        self.packed = ti.field(ti.f64, shape=U + 9)
+        #: (U + 9 + K,) f64: x_cur, E, accepted steps (, ``track``: keypoint error px, ``stats``,
+        #: each joint's seen fraction) — the one read per stage.
+        self.packed = ti.field(ti.f64, shape=U + 9 + k)
+        #: (2, K) f32: per joint, the skinning weight of the body samples seen at ``track``'s
+        #: result (row 0) and of all samples (row 1); see ``joint_seen``.
+        self._seen_w = ti.field(ti.f32, shape=(2, k))
+        #: (K,) f64: each joint's seen fraction at the last ``track``'s result (None before one).
+        self.joint_seen = None
         #: (2U + 3K + 75,) f64: ``track``'s one upload (x0, active, rot_mean, keypoints).
         self.stage_in = ti.field(ti.f64, shape=2 * U + 3 * k + 75)
         # runtime scalars of the row kernel
@@ -1030,6 +1053,29 @@ class BodyFitter:
         x1[3 * K + B:] += a * (x1[3 * K + B:] - x0[3 * K + B:])
         return x1
 
+    def _temporal_target(self, x0) -> np.ndarray:
+        """(K, 3) axis-angle radians: the temporal rows' target of ``track`` from its start x0 —
+        x0's joint rotations, each turned ``track_relax`` of the way to the relaxed pose; the
+        root's row is 0 (the root has no temporal row)."""
+        K = self.K
+        mean = np.asarray(x0, np.float64)[: 3 * K].reshape(K, 3).copy()
+        a = float(self.options.track_relax) * self.relax_fractions()
+        if np.any(a > 0.0):
+            from scipy.spatial.transform import Rotation
+
+            rp = Rotation.from_rotvec(mean)
+            rr = Rotation.from_rotvec(np.asarray(self.prior_mean, np.float64).reshape(K, 3))
+            mean = (Rotation.from_rotvec(a[:, None] * (rr * rp.inv()).as_rotvec()) * rp).as_rotvec()
+        mean[0] = 0.0
+        return mean
+
+    def relax_fractions(self) -> np.ndarray:
+        """(K,) in [0, 1]: how far ``track_relax`` applies to each joint, 1 − s_j / TRACK_SEEN_FULL
+        clipped (s_j = ``joint_seen``); 0 for every joint before a ``track`` measured them."""
+        if self.joint_seen is None:
+            return np.zeros(self.K)
+        return np.clip(1.0 - np.asarray(self.joint_seen, np.float64) / TRACK_SEEN_FULL, 0.0, 1.0)
+
     def track(self, frame, previous, keypoints=None, use_mask=None, iterations=None, before=None) -> BodyFitResult:
         """The body in a preprocessed ``frame``, warm-started from the previous frame's.
 
@@ -1050,8 +1096,7 @@ class BodyFitter:
         n = int(o.track_iterations if iterations is None else iterations)
         kp = self._keypoint_array(keypoints)
         K, B = self.K, self.B
-        mean = x0[: 3 * K].reshape(K, 3).copy()
-        mean[0] = 0.0
+        mean = self._temporal_target(x0)
         # one upload (x0, active, the temporal rows' target, keypoints), then launches only
         # until the one read of the result
         self.stage_in.from_numpy(np.concatenate([x0, self._active_mask(False, not o.track_shape), mean.reshape(-1),
@@ -1084,6 +1129,14 @@ class BodyFitter:
                 pose_from_vector(self.body, self.x_cur)
                 raise
         x, e = out[: self.U].copy(), float(out[self.U])
+        seen = out[self.U + 9: self.U + 9 + self.K]
+        # a joint without body samples (a finger end) takes its parent's fraction
+        parents = self.model.parents
+        for j in range(self.K):
+            if seen[j] < 0.0:
+                p = int(parents[j])
+                seen[j] = seen[p] if p >= 0 and p < j else 1.0
+        self.joint_seen = seen.copy()
         kp_err = float(out[self.U + 2]) * self._kp_scale if self.has_keypoints else 0.0
         return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(),
                              trans=x[3 * K + B:].copy(), residual=e, hypothesis=PREVIOUS,
@@ -1731,6 +1784,46 @@ class BodyFitter:
             st = self.stats[None]
             for c in ti.static(range(6)):
                 self.packed[self.U + 3 + c] = ti.cast(st[c], ti.f64)
+        self._func_joint_seen(body, frame)
+
+    @ti.func
+    def _func_joint_seen(self, body: ti.template(), frame: ti.template()):
+        """``joint_seen`` of the body as posed: per joint, the skinning weight of the body samples
+        that face the camera and project onto a person pixel whose surface lies within
+        TRACK_SEEN_GATE_M of them along its normal (not occluded, not off the data), over the
+        weight of all its samples, into ``packed[U + 9 + j]`` (−1 for a joint without samples).
+        Three top-level loops."""
+        K = ti.static(self.K)
+        S = ti.static(body.max_influences)
+        for j in range(K):
+            self._seen_w[0, j] = 0.0
+            self._seen_w[1, j] = 0.0
+        intr = frame.intrinsics[None]
+        fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+        for r in range(self.V):
+            vi = self.sample[r]
+            v = body.vertices[vi]
+            nb = body.normals[vi]
+            seen = 0
+            if nb.dot(v) < 0.0 and v[2] > _MIN_Z:
+                pj = ti.cast(ti.round(fx * v[0] / v[2] + cx), ti.i32)
+                pi = ti.cast(ti.round(fy * v[1] / v[2] + cy), ti.i32)
+                if 0 <= pi < self.height and 0 <= pj < self.width:
+                    if self.person[pi, pj] != 0 and frame.valid[pi, pj] == PIXEL_SURFEL:
+                        if ti.abs(frame.normal[pi, pj].dot(v - frame.vertex[pi, pj])) <= TRACK_SEEN_GATE_M:
+                            seen = 1
+            for k in ti.static(range(S)):
+                j = body.skin_joint[k, vi]
+                if j >= 0:
+                    w = body.skin_weight[k, vi]
+                    ti.atomic_add(self._seen_w[1, j], w)
+                    if seen == 1:
+                        ti.atomic_add(self._seen_w[0, j], w)
+        for j in range(K):
+            f = -1.0
+            if self._seen_w[1, j] > 0.0:
+                f = ti.cast(self._seen_w[0, j] / self._seen_w[1, j], ti.f64)
+            self.packed[self.U + 9 + j] = f
 
     @ti.func
     def _func_reset_lm(self, lam):

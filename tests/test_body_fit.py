@@ -573,6 +573,52 @@ def test_track_follows_the_motion_from_the_last_frame(waving, fitter, model):
         assert err[hand] <= TRACK_HAND_GAIN * held[hand], (t, err[hand], held[hand])
 
 
+def test_joint_seen_against_numpy(waving, fitter, model):
+    """``track``'s per-joint seen fraction at its result against float64 numpy: the skinning
+    weight of the body samples that face the camera and project onto a person pixel with a
+    surface within TRACK_SEEN_GATE_M along its normal, over that of all the joint's samples
+    (a joint without samples takes its parent's); the raised arm's hand is seen, a finger end
+    behind it is not measured on its own."""
+    from tifusion.fields.frame import PIXEL_SURFEL
+    from tifusion.solvers.body_fit import TRACK_SEEN_GATE_M
+
+    seq, gt = waving
+    f1 = _frame(seq, seq[1], with_mask=True)
+    res = fitter.track(f1, _x_of(fitter, gt, 0), keypoints=seq[1].keypoints)
+    got = np.asarray(fitter.joint_seen, np.float64)
+    out = model.forward(res.betas, res.pose, res.trans)
+    v, n = out.vertices.astype(np.float64), out.normals.astype(np.float64)
+    fr = f1.to_numpy()
+    fx, fy, cx, cy = (float(c) for c in fr["intrinsics"])
+    person = fitter.person.to_numpy()
+    samples = fitter.sample.to_numpy()
+    W8 = model.data.weights.tocsr()
+    # a sample within 0.1 mm of the gate may fall either way in float32: bounds with it out / in
+    seen_w = np.zeros((2, fitter.K))
+    all_w = np.zeros(fitter.K)
+    for vi in samples:
+        p, nb = v[vi], n[vi]
+        seen = (False, False)
+        if nb @ p < 0 and p[2] > 0.05:
+            u, w = int(np.round(fx * p[0] / p[2] + cx)), int(np.round(fy * p[1] / p[2] + cy))
+            if 0 <= w < H and 0 <= u < W and person[w, u] and fr["valid"][w, u] == PIXEL_SURFEL:
+                d = abs(fr["normal"][w, u].astype(np.float64) @ (p - fr["vertex"][w, u]))
+                seen = (d <= TRACK_SEEN_GATE_M - 1e-4, d <= TRACK_SEEN_GATE_M + 1e-4)
+        row = W8.getrow(int(vi))
+        all_w[row.indices] += row.data
+        for b in (0, 1):
+            if seen[b]:
+                seen_w[b, row.indices] += row.data
+    want = np.full((2, fitter.K), -1.0)
+    want[:, all_w > 0] = seen_w[:, all_w > 0] / all_w[all_w > 0]
+    for j, par in enumerate(model.parents):
+        if want[0, j] < 0:
+            want[:, j] = want[:, par] if 0 <= par < j else 1.0
+    assert (got >= want[0] - 1e-5).all() and (got <= want[1] + 1e-5).all(), np.c_[got, want.T]
+    assert (want[1] - want[0]).max() < 0.2                 # the bounds are tight enough to test
+    assert got.max() > 0.2 and (got >= 0).all() and (got <= 1).all()
+
+
 def test_track_on_the_gpu_path(waving, fitter, model):
     """``track`` as it runs on a GPU (the exhaustive nearest scan, one launch per LM iteration,
     the point statistics read with the result), run here: the CPU path's result; an empty frame
@@ -644,3 +690,35 @@ def test_prediction_continues_the_last_motion(fitter):
     np.testing.assert_allclose(xp[3 * K + B:], x1[3 * K + B:] + a * (x1[3 * K + B:] - x0[3 * K + B:]), atol=1e-12)
     np.testing.assert_array_equal(xp[3 * K: 3 * K + B], x1[3 * K: 3 * K + B])
     np.testing.assert_array_equal(fitter.predict(x1, None), x1)
+
+
+def test_temporal_target_relaxes_towards_the_relaxed_pose(fitter):
+    """track's temporal target: the start's joint rotations (root 0) with track_relax 0; with a,
+    each joint on the geodesic from the start to the relaxed pose, a_j of the way (its angle to
+    the start a_j·φ, to the relaxed pose (1 − a_j)·φ, φ their angle), a_j = a for a joint not
+    seen, a/2 at half TRACK_SEEN_FULL, 0 at it or beyond."""
+    from scipy.spatial.transform import Rotation
+
+    from tifusion.solvers.body_fit import TRACK_SEEN_FULL
+
+    K = fitter.K
+    rng = np.random.default_rng(4)
+    x0 = np.r_[rng.normal(size=3 * K) * 0.8, np.zeros(fitter.B + 3)]
+    keep = fitter.options.track_relax, fitter.joint_seen
+    relaxed = Rotation.from_rotvec(np.asarray(fitter.prior_mean, np.float64).reshape(K, 3))
+    start = Rotation.from_rotvec(x0[: 3 * K].reshape(K, 3))
+    phi = (relaxed * start.inv()).magnitude()
+    seen = np.tile([0.0, 0.5 * TRACK_SEEN_FULL, TRACK_SEEN_FULL, 0.9], K)[:K]
+    part = np.tile([1.0, 0.5, 0.0, 0.0], K)[:K]
+    try:
+        fitter.joint_seen = seen
+        for a in (0.0, 0.25, 1.0):
+            fitter.options.track_relax = a
+            got = fitter._temporal_target(x0)
+            assert got.shape == (K, 3) and np.all(got[0] == 0.0)
+            r = Rotation.from_rotvec(got[1:])
+            aj = a * part[1:]
+            np.testing.assert_allclose((r * start[1:].inv()).magnitude(), aj * phi[1:], atol=1e-9)
+            np.testing.assert_allclose((relaxed[1:] * r.inv()).magnitude(), (1 - aj) * phi[1:], atol=1e-9)
+    finally:
+        fitter.options.track_relax, fitter.joint_seen = keep
