@@ -217,7 +217,10 @@ class BodyFitOptions:
     (``joint_seen``: the skinning weight of its body samples that face the camera over a person
     pixel within ``TRACK_SEEN_GATE_M`` of the surface there, over that of all its samples). A
     hidden foot or a hand behind the torso relaxes back over ~1/a frames instead of keeping
-    whatever it drifted to; a seen joint keeps the prediction. 0: off."""
+    whatever it drifted to; a seen joint keeps the prediction. 0: off (the default). Measured
+    2026-12-24 at 640×480 over 150 frames (BENCHMARKS.md): a = 0.05 leaves the wave as it was,
+    but the turn's hidden feet keep their yaw (their heels are seen) and the squat's forward arms
+    and the CMU walk's limbs get worse (walk 17.8 cm mean of per-frame maxima)."""
     w_keypoint_depth: float = 0.0
     """Weight of the one-sided keypoint depth rows, m⁻² (0: off, the default): per seen BODY_25
     point (confidence ≥ ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z

@@ -197,6 +197,9 @@ class Reconstructor:
                      "x_before": None if self._x_before is None else np.asarray(self._x_before, np.float64),
                      "keypoint_quiet": int(self._kp_quiet),
                      "last_residual": None if self.last_body_residual is None else float(self.last_body_residual)}
+        seen = None if self._fitter is None else self._fitter.joint_seen
+        # the per-joint seen fractions of the last tracked frame (``body_fit.track_relax`` reads them)
+        d["body"]["joint_seen"] = None if seen is None else np.asarray(seen, np.float64)
         if self._coupling is not None:
             # "joint": which nodes are bound to which body vertex (E_bind), and whether it is on
             d["body"]["node_body_vertex"] = self._binder.node_body_vertex.to_numpy()
@@ -241,6 +244,9 @@ class Reconstructor:
         self._x_before = None if xb is None else np.asarray(xb, np.float64)
         self._kp_quiet = int(body.get("keypoint_quiet", 0))
         self.last_body_residual = body.get("last_residual")
+        if self._fitter is not None:
+            seen = body.get("joint_seen")
+            self._fitter.joint_seen = None if seen is None else np.asarray(seen, np.float64)
         if self.use_body and self.body_params is not None:
             self.model.forward(*self.body_params)          # the body fields posed as saved
         if self._coupling is not None:
