@@ -1132,14 +1132,7 @@ class BodyFitter:
                 pose_from_vector(self.body, self.x_cur)
                 raise
         x, e = out[: self.U].copy(), float(out[self.U])
-        seen = out[self.U + 9: self.U + 9 + self.K]
-        # a joint without body samples (a finger end) takes its parent's fraction
-        parents = self.model.parents
-        for j in range(self.K):
-            if seen[j] < 0.0:
-                p = int(parents[j])
-                seen[j] = seen[p] if p >= 0 and p < j else 1.0
-        self.joint_seen = seen.copy()
+        self.joint_seen = out[self.U + 9: self.U + 9 + self.K].copy()
         kp_err = float(out[self.U + 2]) * self._kp_scale if self.has_keypoints else 0.0
         return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(),
                              trans=x[3 * K + B:].copy(), residual=e, hypothesis=PREVIOUS,
@@ -1377,29 +1370,24 @@ class BodyFitter:
             elif r < P + V:
                 vi = self.sample[r - P]
                 v = body.vertices[vi]
-                nb = body.normals[vi]
-                if nb.dot(v) < 0.0 and v[2] > _MIN_Z:
-                    u = fx * v[0] / v[2] + cx
-                    vv = fy * v[1] / v[2] + cy
-                    pj = ti.cast(ti.round(u), ti.i32)
-                    pi = ti.cast(ti.round(vv), ti.i32)
+                facing, on_data, pi, pj = self._func_sample_pixel(frame, v, body.normals[vi], fx, fy, cx, cy)
+                if facing == 1:
                     e = c_b2d * sigma * sigma
                     cls = 3
-                    if 0 <= pi < self.height and 0 <= pj < self.width:
-                        if self.person[pi, pj] != 0 and frame.valid[pi, pj] == PIXEL_SURFEL:
-                            q = frame.vertex[pi, pj]
-                            if v[2] > q[2] + sc[4]:
-                                e = 0.0           # behind the surface seen: occluded, free
-                                cls = 0
-                            else:
-                                nrm = frame.normal[pi, pj]
-                                pos = v
-                                res = nrm.dot(v - q)
-                                ee, ww = self._func_gm(res, sigma)
-                                e = c_b2d * ee
-                                w = c_b2d * ww
-                                cls = 2
-                                kind = 1
+                    if on_data == 1:
+                        q = frame.vertex[pi, pj]
+                        if v[2] > q[2] + sc[4]:
+                            e = 0.0               # behind the surface seen: occluded, free
+                            cls = 0
+                        else:
+                            nrm = frame.normal[pi, pj]
+                            pos = v
+                            res = nrm.dot(v - q)
+                            ee, ww = self._func_gm(res, sigma)
+                            e = c_b2d * ee
+                            w = c_b2d * ww
+                            cls = 2
+                            kind = 1
             elif r < base_lim:
                 k = (r - base_kp) // 3
                 axis = (r - base_kp) % 3
@@ -1794,8 +1782,8 @@ class BodyFitter:
         """``joint_seen`` of the body as posed: per joint, the skinning weight of the body samples
         that face the camera and project onto a person pixel whose surface lies within
         TRACK_SEEN_GATE_M of them along its normal (not occluded, not off the data), over the
-        weight of all its samples, into ``packed[U + 9 + j]`` (−1 for a joint without samples).
-        Three top-level loops."""
+        weight of all its samples, into ``packed[U + 9 + j]`` (a joint without samples: its
+        parent's). Three top-level loops."""
         K = ti.static(self.K)
         S = ti.static(body.max_influences)
         for j in range(K):
@@ -1806,15 +1794,10 @@ class BodyFitter:
         for r in range(self.V):
             vi = self.sample[r]
             v = body.vertices[vi]
-            nb = body.normals[vi]
+            _, on_data, pi, pj = self._func_sample_pixel(frame, v, body.normals[vi], fx, fy, cx, cy)
             seen = 0
-            if nb.dot(v) < 0.0 and v[2] > _MIN_Z:
-                pj = ti.cast(ti.round(fx * v[0] / v[2] + cx), ti.i32)
-                pi = ti.cast(ti.round(fy * v[1] / v[2] + cy), ti.i32)
-                if 0 <= pi < self.height and 0 <= pj < self.width:
-                    if self.person[pi, pj] != 0 and frame.valid[pi, pj] == PIXEL_SURFEL:
-                        if ti.abs(frame.normal[pi, pj].dot(v - frame.vertex[pi, pj])) <= TRACK_SEEN_GATE_M:
-                            seen = 1
+            if on_data == 1 and ti.abs(frame.normal[pi, pj].dot(v - frame.vertex[pi, pj])) <= TRACK_SEEN_GATE_M:
+                seen = 1
             for k in ti.static(range(S)):
                 j = body.skin_joint[k, vi]
                 if j >= 0:
@@ -1822,11 +1805,35 @@ class BodyFitter:
                     ti.atomic_add(self._seen_w[1, j], w)
                     if seen == 1:
                         ti.atomic_add(self._seen_w[0, j], w)
+        # serial, parents first: a joint without samples (a finger end) takes its parent's
+        ti.loop_config(serialize=True)
         for j in range(K):
-            f = -1.0
+            f = 1.0
             if self._seen_w[1, j] > 0.0:
                 f = ti.cast(self._seen_w[0, j] / self._seen_w[1, j], ti.f64)
+            else:
+                p = body.parents[j]
+                if 0 <= p < j:
+                    f = self.packed[self.U + 9 + p]
             self.packed[self.U + 9 + j] = f
+
+    @ti.func
+    def _func_sample_pixel(self, frame: ti.template(), v, nb, fx, fy, cx, cy):
+        """Where a body sample (position v, normal nb, camera frame) meets the data: (facing: it
+        faces the camera in front of the camera plane; on_data: it also projects inside the image
+        onto a person pixel with a surface; the pixel's row and column)."""
+        facing = 0
+        on_data = 0
+        pi = 0
+        pj = 0
+        if nb.dot(v) < 0.0 and v[2] > _MIN_Z:
+            facing = 1
+            pj = ti.cast(ti.round(fx * v[0] / v[2] + cx), ti.i32)
+            pi = ti.cast(ti.round(fy * v[1] / v[2] + cy), ti.i32)
+            if 0 <= pi < self.height and 0 <= pj < self.width:
+                if self.person[pi, pj] != 0 and frame.valid[pi, pj] == PIXEL_SURFEL:
+                    on_data = 1
+        return facing, on_data, pi, pj
 
     @ti.func
     def _func_reset_lm(self, lam):

@@ -643,9 +643,9 @@ def _kernel_node_init(init: ti.template(), q: ti.types.ndarray(dtype=ti.f32, ndi
 
 
 def test_new_node_blends_its_four_nearest_nodes(rig, rng_seed):
-    """Graph growth's node initialisation (``BlendedNodeInit``), by the node index's ring search
-    and by the brute-force scan: the float64 blend of the 4 nearest nodes (cKDTree) with Gaussian
-    weights exp(-(d² - d₀²)/(2 r²)), for queries inside the nodes' cloud and far outside it."""
+    """Graph growth's node initialisation (``BlendedNodeInit``, the node index's ring search):
+    the float64 blend of the 4 nearest nodes (cKDTree) with Gaussian weights
+    exp(-(d² - d₀²)/(2 r²)), for queries inside the nodes' cloud and far outside it."""
     from tifusion.solvers.dualquat import np_dq_blend, np_random_unit_dq
     from tifusion.surfel_fusion import BlendedNodeInit
 
@@ -656,17 +656,14 @@ def test_new_node_blends_its_four_nearest_nodes(rig, rng_seed):
     dq = np_random_unit_dq(rng, n, max_angle=0.6, trans_scale=0.1).astype(np.float32)
     graph.from_numpy({"ref_pos": pos, "dq": dq, "node_radius": R_NODE})
     b.build_index()
-    count = ti.field(ti.i32, shape=())
-    count[None] = n
     q = np.concatenate([rng.uniform(-0.3, 0.3, (60, 3)) + [0.0, 0.0, 1.5],      # among the nodes
                         rng.normal(size=(20, 3)) * 2.0 + [0.0, 0.0, 1.5]])       # mostly far outside
     q = q.astype(np.float32)
     d, idx = cKDTree(pos.astype(np.float64)).query(q.astype(np.float64), k=4)
     w = np.exp(-(d ** 2 - d[:, :1] ** 2) / (2.0 * R_NODE ** 2))
     want = np_dq_blend(dq[idx].astype(np.float64), w)
-    for grid in (b.knn.grid, None):
-        out = np.zeros((len(q), 8), np.float32)
-        _kernel_node_init(BlendedNodeInit(graph, count, grid), q, out)
-        # a DQ and its negative are the same transform: compare up to sign
-        sign = np.where(np.sum(out[:, :4] * want[:, :4], axis=1) < 0, -1.0, 1.0)[:, None]
-        np.testing.assert_allclose(sign * out, want, atol=2e-5, err_msg=f"grid={grid is not None}")
+    out = np.zeros((len(q), 8), np.float32)
+    _kernel_node_init(BlendedNodeInit(graph, b.knn.grid), q, out)
+    # a DQ and its negative are the same transform: compare up to sign
+    sign = np.where(np.sum(out[:, :4] * want[:, :4], axis=1) < 0, -1.0, 1.0)[:, None]
+    np.testing.assert_allclose(sign * out, want, atol=2e-5)

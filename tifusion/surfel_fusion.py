@@ -103,48 +103,20 @@ class BlendedNodeInit:
     dual-quaternion blend of the 4 nearest existing nodes (Gaussian weights, r_node), as
     SurfelWarp does, so surfels that gain the new node keep the warp they had.
 
-    With ``grid`` (the ``GraphBuilder``'s node index, which holds exactly the nodes that existed
-    before the growth call while it samples) the 4 nearest come from its exact ring search;
-    without it, from a brute-force scan of the first ``count_before`` nodes — one thread's loop
-    over every node per new node, the slow path on a GPU. Ties go to the smaller node index
-    either way, so both give the same nodes.
+    ``grid``: the ``GraphBuilder``'s node index, which holds exactly the nodes that existed
+    before the growth call while it samples; the 4 nearest come from its exact ring search (ties
+    to the smaller node index).
     """
 
-    def __init__(self, graph, count_before, grid=None):
+    def __init__(self, graph, grid):
         self.graph = graph
-        #: () i32: nodes that existed before the growth call (the ones that may be blended).
-        self.count_before = count_before
-        #: a ``PointHashGrid`` over those nodes' reference positions, or None.
+        #: a ``PointHashGrid`` over the existing nodes' reference positions.
         self.grid = grid
-        self._by_grid = grid is not None
-
-    @ti.func
-    def _func_brute_nearest4(self, position):
-        g = self.graph
-        n = self.count_before[None]
-        best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
-        best_i = ti.Vector([-1, -1, -1, -1])
-        for k in range(n):
-            d = (g.ref_pos[k] - position).norm_sqr()
-            if d < best_d[3]:
-                # insert into the sorted 4-list: replace the last, bubble it up (static indices)
-                best_d[3] = d
-                best_i[3] = k
-                for s in ti.static(range(3, 0, -1)):
-                    if best_d[s] < best_d[s - 1]:
-                        best_d[s], best_d[s - 1] = best_d[s - 1], best_d[s]
-                        best_i[s], best_i[s - 1] = best_i[s - 1], best_i[s]
-        return best_i, best_d
 
     @ti.func
     def node_dq(self, position):
         g = self.graph
-        best_i = ti.Vector([-1, -1, -1, -1])
-        best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
-        if ti.static(self._by_grid):
-            best_i, best_d = ti_grid_nearest_k(self.grid, position, -1, 1e30, 4)
-        else:
-            best_i, best_d = self._func_brute_nearest4(position)
+        best_i, best_d = ti_grid_nearest_k(self.grid, position, -1, 1e30, 4)
         out = ti_dq_identity()
         if best_i[0] >= 0:
             r2 = g.node_radius[None] * g.node_radius[None]
@@ -193,10 +165,6 @@ class _Counts:
         out[1] = g.count[None]
         out[2] = s.dropped[None]
         out[3] = g.dropped[None]
-
-    @ti.kernel
-    def copy_node_count(self, g: ti.template(), out: ti.template()):
-        out[None] = g.count[None]
 
     @ti.kernel
     def gather_after_fusion(self, s: ti.template(), g: ti.template(), stats: ti.template(),
@@ -295,8 +263,7 @@ class SurfelFusion:
         self.fusion_stats = {}
         self._reinit = _Reinit()
         self._keep = ti.field(ti.i32, shape=c.capacity.surfels)
-        self._count_before = ti.field(ti.i32, shape=())
-        self._node_init = BlendedNodeInit(self.graph, self._count_before, self.builder.knn.grid)
+        self._node_init = BlendedNodeInit(self.graph, self.builder.knn.grid)
         self.solver = None
         try:
             from tifusion.solvers.warp_solver import WarpSolver
@@ -382,7 +349,6 @@ class SurfelFusion:
             counts = [int(pk[_PACK_SURFELS]), int(pk[_PACK_NODES]), int(pk[_PACK_DROPPED_SURFELS]),
                       int(pk[_PACK_DROPPED_NODES])]
             if count:
-                self._counts_kernel.copy_node_count(self.graph, self._count_before)    # no host read
                 self.builder.grow(start, count, node_init=self._node_init)             # one host read
                 counts[1], counts[3] = self.builder.last_counts
                 from tifusion.solvers.warp import warp_nodes_counted, warp_surfels
