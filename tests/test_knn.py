@@ -284,8 +284,10 @@ def test_query_range_matches_full_and_leaves_rest(rig, kernel, rng_seed):
 
 @pytest.mark.parametrize("max_distance", [None, 0.05])
 def test_scan_matches_grid_and_reference(rig, rng_seed, max_distance):
-    """The exhaustive scan (the GPU binder's per-frame path): exactly the grid query's results on
-    a row range (the same float32 distances and ties), cKDTree's neighbours, other rows left."""
+    """The exhaustive scan (the GPU binder's per-frame path): the grid query's results on a row
+    range (the same neighbours in the same order; distances and weights to a float32 ulp — on
+    CUDA the two kernels' multiply-adds may contract differently, seen 2026-12-24 on an H200),
+    cKDTree's neighbours, other rows left."""
     rng = np.random.default_rng(rng_seed + 20)
     p = sphere_points(6890, radius=0.4)
     q = sphere_shell_queries(3000, rng, 0.4, -0.05, 0.3)
@@ -300,7 +302,10 @@ def test_scan_matches_grid_and_reference(rig, rng_seed, max_distance):
     inside = np.zeros(3000, bool)
     inside[start:start + count] = True
     for key in ("idx", "weights", "dist", "on_body"):
-        np.testing.assert_array_equal(got[key][inside], full[key][inside])
+        if key in ("idx", "on_body"):
+            np.testing.assert_array_equal(got[key][inside], full[key][inside])
+        else:
+            np.testing.assert_allclose(got[key][inside], full[key][inside], rtol=1e-6, atol=1e-7)
         np.testing.assert_array_equal(got[key][~inside], sentinel[key][~inside])
     assert_knn_matches({k: v[inside] for k, v in got.items()}, p, q[inside], max_distance=max_distance)
 

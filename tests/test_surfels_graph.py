@@ -643,8 +643,8 @@ def _kernel_node_init(init: ti.template(), q: ti.types.ndarray(dtype=ti.f32, ndi
 
 
 def test_new_node_blends_its_four_nearest_nodes(rig, rng_seed):
-    """Graph growth's node initialisation (``BlendedNodeInit``, the node index's ring search):
-    the float64 blend of the 4 nearest nodes (cKDTree) with Gaussian weights
+    """Graph growth's node initialisation (``BlendedNodeInit``: a scan of the nodes its index
+    holds): the float64 blend of the 4 nearest nodes (cKDTree) with Gaussian weights
     exp(-(d² - d₀²)/(2 r²)), for queries inside the nodes' cloud and far outside it."""
     from tifusion.solvers.dualquat import np_dq_blend, np_random_unit_dq
     from tifusion.surfel_fusion import BlendedNodeInit
