@@ -244,6 +244,59 @@ def test_retarget_bone_directions_match_bvh(clips, retargeted, model, key):
             assert d_model @ d_bvh >= MIN_COS, (key, f, a, b, d_model @ d_bvh)
 
 
+def test_retarget_palm_twist(clips, retargeted, model):
+    """The palm twist turns each forearm and hand about the forearm so the model's thumb lies
+    where the BVH thumb does: at the BVH rest the posed model's thumb vertices (their centroid's
+    part across the hand bone) point along the BVH thumb's End Site (float64 numpy here, not the
+    retargeting's helpers); it moves no joint but the thumbs and finger bases (the bone
+    directions are those without the twist) and brings the walk's forearms inside the prior's
+    limits (on CMU 131_01 the shortest arc alone left them 26–34° outside)."""
+    from tifusion.solvers.body_prior import pose_prior_arrays
+
+    clip = clips["walk"]
+    with_t, without = retargeted["walk"], retarget_bvh(clip, model, fps=30, palm_twist=False)
+    d = model.data
+    names = list(d.joint_names)
+    _, bpos = clip.forward_kinematics()
+    # 1. the twist is about the bones: every joint but the thumbs and finger bases stays put
+    moved = {names.index(n) for n in ("LThumb", "RThumb", "LeftFingerBase", "RightFingerBase")}
+    keep = [j for j in range(len(names)) if j not in moved]
+    for f in (0, 40, 80):
+        ja = model.forward(pose=with_t.frame(f)[0], trans=with_t.frame(f)[1]).joints.astype(np.float64)
+        jb = model.forward(pose=without.frame(f)[0], trans=without.frame(f)[1]).joints.astype(np.float64)
+        np.testing.assert_allclose(ja[keep], jb[keep], atol=2e-5)
+    # 2. at the BVH rest (every channel zero) the model's thumb points along the BVH thumb
+    rest = retarget_bvh(type(clip)(source=clip.source, joint_names=list(clip.joint_names),
+                                   parents=clip.parents.copy(), offsets=clip.offsets.copy(),
+                                   channels=list(clip.channels), end_sites=dict(clip.end_sites),
+                                   frame_time=clip.frame_time, values=np.zeros((2, clip.values.shape[1]))),
+                        model, fps=30)
+    out = model.forward(pose=rest.frame(0)[0], trans=rest.frame(0)[1])
+    verts, joints = out.vertices.astype(np.float64), out.joints.astype(np.float64)
+    w = d.weights.tocsc()
+    for side, hand, fing, thumb, bthumb in (("left", "LeftHand", "LeftHandFinger1", "LThumb", "LThumb"),
+                                           ("right", "RightHand", "RightHandFinger1", "RThumb", "RThumb")):
+        ih, i_f, it = names.index(hand), names.index(fing), names.index(thumb)
+        axis = _unit(joints[i_f] - joints[ih])
+        u = verts[w[:, it].toarray().ravel() > 0.5].mean(0) - joints[ih]
+        u = _unit(u - (u @ axis) * axis)
+        b = clip.end_sites[clip.index(bthumb)]                    # the rest world rotation is I
+        b = _unit(b - (b @ axis) * axis)
+        assert u @ b > np.cos(np.radians(2.0)), (side, np.degrees(np.arccos(np.clip(u @ b, -1, 1))))
+    # 3. the forearms' prior coordinates: inside the limits with the twist, not without
+    jr = rest_joints(model)
+    pa = pose_prior_arrays(names, jr, d.parents)
+
+    def excess(motion, name):
+        k = names.index(name)
+        phi = np.einsum("ab,tb->ta", pa["frames"][k], motion.poses.reshape(motion.num_frames, -1, 3)[:, k])
+        return float(np.max(np.maximum(phi - pa["hi"][k], 0) + np.maximum(pa["lo"][k] - phi, 0)))
+
+    for fore in ("LeftForeArm", "RightForeArm"):
+        assert excess(with_t, fore) < np.radians(2.0), (fore, np.degrees(excess(with_t, fore)))
+        assert excess(without, fore) > np.radians(15.0), (fore, np.degrees(excess(without, fore)))
+
+
 def _rotated_clip(clip, m):
     """The same clip in a world frame turned by the rotation ``m`` (offsets, channels, root path)."""
     from tifusion.synth.bvh import BvhClip

@@ -405,7 +405,8 @@ def _bone_end(clip, rest, b, b_end):
 
 
 def retarget_bvh(clip: BvhClip, model, *, fps: float = 30.0, scale: float | None = None,
-                 joint_map: dict | None = None, betas=None, name: str | None = None) -> Motion:
+                 joint_map: dict | None = None, betas=None, name: str | None = None,
+                 palm_twist: bool = True) -> Motion:
     """Retarget a BVH clip onto an SMPL-format model by joint name; returns a :class:`Motion` at ``fps``.
 
     Names. BVH joint → model joint by name, in the scheme that matches most joints: identical
@@ -433,7 +434,9 @@ def retarget_bvh(clip: BvhClip, model, *, fps: float = 30.0, scale: float | None
     head, clavicles, toes, fingers) take ``A_j = A_parent``: their joints sit at different places
     in the two skeletons (the CMU clavicle starts at the spine, the rig's near the shoulder), so
     their rest directions are not comparable and only the BVH's rotation *about the rest* is
-    transferred. Local rotations are then ``θ_j = W_parentᵀ W_j``.
+    transferred. With ``palm_twist`` (default) each forearm and hand are then turned about the
+    forearm so the model's thumb lies where the BVH's thumb does (:func:`_twist_palms`): the arc
+    alone leaves the palm's roll to chance. Local rotations are then ``θ_j = W_parentᵀ W_j``.
 
     Root translation. The BVH root trajectory, scaled by ``scale`` (default: the model's leg
     length over the BVH's, thigh + shin averaged over both sides), relative to the first frame's
@@ -487,6 +490,8 @@ def retarget_bvh(clip: BvhClip, model, *, fps: float = 30.0, scale: float | None
             if np.linalg.norm(d_model) < 1e-9:
                 continue
             align[j] = _arc(a_p @ _unit(d_model), d_bvh) @ a_p
+    if palm_twist:
+        _twist_palms(align, clip, brest, c, d, jrest, parents, roles, inv, betas)
 
     w_bvh, p_bvh = clip.forward_kinematics()
     nf = clip.num_frames
@@ -512,6 +517,76 @@ def retarget_bvh(clip: BvhClip, model, *, fps: float = 30.0, scale: float | None
     pos = _fk(jrest, parents, local_to_world(motion.rotations(), parents), motion.trans)
     motion.trans[:, 1] += jrest[feet, 1].min() - pos[:, feet, 1].min()
     return motion
+
+
+def _thumb_reference(d, jrest, betas, hand, thumb, d_hand):
+    """The model's palm reference at rest: the thumb's vertices' centroid from the wrist, the
+    part perpendicular to the hand bone ``d_hand`` (unit), or None."""
+    w = d.weights.tocsc()[:, thumb].toarray().ravel()
+    sel = w > 0.5
+    if sel.sum() < 3:
+        return None
+    v = np.asarray(d.v_template, np.float64)[sel]
+    if betas is not None:
+        b = np.asarray(betas, np.float64).reshape(-1)
+        v = v + np.einsum("ncb,b->nc", d.shapedirs[sel][:, :, : b.shape[0]], b)
+    u = v.mean(0) - jrest[hand]
+    u = u - (u @ d_hand) * d_hand
+    return u if np.linalg.norm(u) > 1e-4 else None
+
+
+def _twist_palms(align, clip, brest, c, d, jrest, parents, roles, inv, betas):
+    """Turn each side's forearm and hand alignments about the BVH forearm so the model's thumb
+    lies where the BVH's thumb does (in place). The shortest arc leaves a bone's twist to chance:
+    the built-in body's hand, which points forward at its rest and down at CMU's, comes out with
+    its thumb 43° round from the BVH's, so the BVH's wrist and elbow motion turns the model's hand
+    and forearm about the wrong axes (on CMU 131_01 the forearms swung sideways 26–34° past the
+    prior's limits, the right hand's side deviation reached 99°; with the twist: forearms inside,
+    the hand 87° — the clip's own wrist channels are that wild). The turn is about the BVH forearm's rest
+    direction; the hand, aligned by the arc from its parent, turns with it (the arc commutes with a
+    rotation about its target when the BVH hand continues the forearm, as CMU's does), and a
+    remainder, if any, is taken at the hand. Needs a thumb joint on both sides with vertices
+    skinned to it and a BVH thumb with an End Site; a side without them is left as it was."""
+    names = list(d.joint_names)
+    for side in _SIDES:
+        S, U = side.capitalize(), side[0].upper()
+        if not all(roles.has(f"{side}_{r}") for r in ("forearm", "hand", "fingers")):
+            continue
+        fore, hand, fing = (roles.joint(f"{side}_{r}") for r in ("forearm", "hand", "fingers"))
+        thumb = next((names.index(n) for n in (f"{U}Thumb", f"{side}_thumb") if n in names), None)
+        if thumb is None or hand not in inv or fing not in inv or thumb not in inv or fore not in inv:
+            continue
+        bt = inv[thumb]
+        if bt not in clip.end_sites:
+            continue
+        d_hand = _unit(jrest[fing] - jrest[hand])
+        u_model = _thumb_reference(d, jrest, betas, hand, thumb, d_hand)
+        end = _bone_end(clip, brest, inv[hand], inv[fing])
+        if u_model is None or end is None:
+            continue
+        d_bvh = _unit(c @ (end - brest[inv[hand]]))
+        # the BVH thumb's tip direction at rest (world rotation of its joint, then the End Site)
+        w_rest, _ = clip.forward_kinematics(np.zeros((1, sum(len(ch) for ch in clip.channels))))
+        u_bvh = c @ (w_rest[0, bt] @ clip.end_sites[bt])
+        u_bvh = u_bvh - (u_bvh @ d_bvh) * d_bvh
+        if np.linalg.norm(u_bvh) < 1e-6:
+            continue
+        end_f = _bone_end(clip, brest, inv[fore], inv[hand])
+        axis = _unit(c @ (end_f - brest[inv[fore]])) if end_f is not None else d_bvh
+        for top, ax in ((fore, axis), (hand, d_bvh)):
+            a = align[hand] @ u_model
+            a = a - (a @ d_bvh) * d_bvh
+            if np.linalg.norm(a) < 1e-9:
+                break
+            a, b = _unit(a), _unit(u_bvh)
+            rot = Rotation.from_rotvec(ax * np.arctan2(np.cross(a, b) @ d_bvh, a @ b)).as_matrix()
+            # the turned joint's subtree (parents precede children)
+            sub = {top}
+            for k in range(top + 1, len(parents)):
+                if parents[k] in sub:
+                    sub.add(k)
+            for k in sub:
+                align[k] = rot @ align[k]
 
 
 def _spine_bones(roles):
