@@ -221,18 +221,23 @@ class BodyFitOptions:
     2026-12-24 at 640×480 over 150 frames (BENCHMARKS.md): a = 0.05 leaves the wave as it was,
     but the turn's hidden feet keep their yaw (their heels are seen) and the squat's forward arms
     and the CMU walk's limbs get worse (walk 17.8 cm mean of per-frame maxima)."""
-    w_keypoint_depth: float = 0.0
-    """Weight of the one-sided keypoint depth rows, m⁻² (0: off, the default): per seen BODY_25
-    point (confidence ≥ ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z
-    the mapped joint's depth and z_max the median depth of the person pixels around the keypoint
-    plus ``KEYPOINT_DEPTH_BEHIND`` plus ``keypoint_depth_margin``: a joint the detector reports
-    is taken not to hide behind the surface over it. Measured at 1e-3 (640×480, 150 frames,
-    with the keypoint refit trigger): the CMU walk 13.3 → 12.1 cm mean of per-frame maxima (a
-    hand no longer placed behind the torso on its keypoint's ray), but the turn 4.2 → 5.8 cm —
-    a detector also reports the far hand of a side-on body, which *is* behind the torso, and the
-    rows pull it onto the front. Off until keypoints carry a trustworthy visibility."""
-    keypoint_depth_margin: float = 0.04
-    """Metres of slack of the keypoint depth rows."""
+    w_keypoint_depth: float = 1e-3
+    """Weight of the one-sided keypoint depth rows, m⁻² (0: off): per seen BODY_25 point
+    (confidence ≥ ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z the
+    mapped joint's depth and z_max the median depth of the person pixels around the keypoint plus
+    ``KEYPOINT_DEPTH_BEHIND`` plus ``keypoint_depth_margin``: a joint the detector reports is
+    taken not to lie far behind the surface over it (a hand put behind the torso on its
+    keypoint's ray while the camera sees it in front). Measured 2026-12-24 (640×480, 150 frames,
+    "track", this 2-core CPU; BENCHMARKS.md), 1e-3 with a 0.15 m margin against off: the CMU walk
+    12.99 → 11.41 cm mean of per-frame maxima (8.35 → 7.01 cm and 45 → 25 frames over 10 cm on
+    the core joints; 67 → 72 frames over 10 cm on all joints, at finger ends), the turn 4.58 → 4.50 cm, the wave and the squat unchanged to the digit.
+    With the earlier 0.04 m margin the rows also pulled the side-on turn's far hand — which
+    detectors report though it is behind the torso — onto the front (turn 4.2 → 5.8 cm)."""
+    keypoint_depth_margin: float = 0.15
+    """Metres a reported joint may lie behind the surface seen over its keypoint beyond its
+    ``KEYPOINT_DEPTH_BEHIND`` before its depth row acts: about a trunk's thickness, since a
+    detector reports a hand or an elbow hidden just behind the torso (the synthetic detector: up
+    to 12 cm behind the surface at its pixel)."""
     track_shape: bool = False
     """``track`` moves β too; off: β is held within a frame (it is refined after fusion)."""
 

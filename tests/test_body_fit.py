@@ -150,7 +150,7 @@ def test_jacobians_against_finite_differences(scenes, fitter, model):
     zmax = fitter.kp_zmax.to_numpy().astype(np.float64)
     sigma = 0.05
     was = fitter.options.w_keypoint_depth
-    fitter.options.w_keypoint_depth = 1e-3               # the depth rows on (off by default)
+    fitter.options.w_keypoint_depth = 1e-3               # the depth rows on (whatever the default)
     try:
         fitter.evaluate_current(sigma)
     finally:
@@ -232,7 +232,7 @@ def test_keypoint_depth_bounds_against_numpy(scenes, fitter):
     kp = np.asarray(fr.keypoints, np.float64).copy()
     kp[3, 2] = 0.0                                        # one point unseen
     was = fitter.options.w_keypoint_depth
-    fitter.options.w_keypoint_depth = 1e-3               # the depth rows on (off by default)
+    fitter.options.w_keypoint_depth = 1e-3               # the depth rows on (whatever the default)
     try:
         fitter.prepare(f, use_mask=True, keypoints=kp)
         got = fitter.kp_zmax.to_numpy()

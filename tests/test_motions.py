@@ -245,8 +245,8 @@ def test_retarget_bone_directions_match_bvh(clips, retargeted, model, key):
 
 
 def test_retarget_palm_twist(clips, retargeted, model):
-    """The palm twist turns each forearm and hand about the forearm so the model's thumb lies
-    where the BVH thumb does: at the BVH rest the posed model's thumb vertices (their centroid's
+    """The palm twist (an option) turns each forearm and hand about the forearm so the model's
+    thumb lies where the BVH thumb does: at the BVH rest the posed model's thumb vertices (their centroid's
     part across the hand bone) point along the BVH thumb's End Site (float64 numpy here, not the
     retargeting's helpers); it moves no joint but the thumbs and finger bases (the bone
     directions are those without the twist) and brings the walk's forearms inside the prior's
@@ -254,7 +254,7 @@ def test_retarget_palm_twist(clips, retargeted, model):
     from tifusion.solvers.body_prior import pose_prior_arrays
 
     clip = clips["walk"]
-    with_t, without = retargeted["walk"], retarget_bvh(clip, model, fps=30, palm_twist=False)
+    with_t, without = retarget_bvh(clip, model, fps=30, palm_twist=True), retargeted["walk"]
     d = model.data
     names = list(d.joint_names)
     _, bpos = clip.forward_kinematics()
@@ -270,7 +270,7 @@ def test_retarget_palm_twist(clips, retargeted, model):
                                    parents=clip.parents.copy(), offsets=clip.offsets.copy(),
                                    channels=list(clip.channels), end_sites=dict(clip.end_sites),
                                    frame_time=clip.frame_time, values=np.zeros((2, clip.values.shape[1]))),
-                        model, fps=30)
+                        model, fps=30, palm_twist=True)
     out = model.forward(pose=rest.frame(0)[0], trans=rest.frame(0)[1])
     verts, joints = out.vertices.astype(np.float64), out.joints.astype(np.float64)
     w = d.weights.tocsc()

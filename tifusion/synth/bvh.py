@@ -406,7 +406,7 @@ def _bone_end(clip, rest, b, b_end):
 
 def retarget_bvh(clip: BvhClip, model, *, fps: float = 30.0, scale: float | None = None,
                  joint_map: dict | None = None, betas=None, name: str | None = None,
-                 palm_twist: bool = True) -> Motion:
+                 palm_twist: bool = False) -> Motion:
     """Retarget a BVH clip onto an SMPL-format model by joint name; returns a :class:`Motion` at ``fps``.
 
     Names. BVH joint → model joint by name, in the scheme that matches most joints: identical
@@ -434,9 +434,16 @@ def retarget_bvh(clip: BvhClip, model, *, fps: float = 30.0, scale: float | None
     head, clavicles, toes, fingers) take ``A_j = A_parent``: their joints sit at different places
     in the two skeletons (the CMU clavicle starts at the spine, the rig's near the shoulder), so
     their rest directions are not comparable and only the BVH's rotation *about the rest* is
-    transferred. With ``palm_twist`` (default) each forearm and hand are then turned about the
-    forearm so the model's thumb lies where the BVH's thumb does (:func:`_twist_palms`): the arc
-    alone leaves the palm's roll to chance. Local rotations are then ``θ_j = W_parentᵀ W_j``.
+    transferred. With ``palm_twist`` each forearm and hand are then turned about the forearm so
+    the model's thumb lies where the BVH's thumb does (:func:`_twist_palms`): the arc alone
+    leaves the palm's roll to chance. Off by default: the body fit's hypotheses, its relaxed pose
+    and the built-in synthetic motions aim their bones by the same shortest arcs, so their palms
+    share the arc's roll; with the twist the CMU walk's hands keep the actor's roll, ~43° from
+    theirs, and the tracker did worse on it (2026-12-24, 150 frames 640×480, "track": 18.2 cm
+    mean of per-frame maxima, 128 frames over 10 cm, against 13.0 cm and 67 without — the
+    forearm twist it must then find is hardly seen in depth), though without the twist the
+    clip's elbow motion bends the model's forearms sideways past the prior's limits. Local
+    rotations are then ``θ_j = W_parentᵀ W_j``.
 
     Root translation. The BVH root trajectory, scaled by ``scale`` (default: the model's leg
     length over the BVH's, thigh + shin averaged over both sides), relative to the first frame's
