@@ -471,6 +471,10 @@ class BodyFitter:
         #: (25,) f32: the deepest a seen keypoint's joint may lie (the surface seen around its
         #: pixel plus KEYPOINT_DEPTH_BEHIND plus ``keypoint_depth_margin``), metres; 0: no bound.
         self.kp_zmax = ti.field(ti.f32, shape=25)
+        #: scratch of ``_kernel_keypoint_zmax``: per keypoint its window's person-pixel count and
+        #: the two middle depths (metres).
+        self._kp_n = ti.field(ti.i32, shape=25)
+        self._kp_mid = ti.Vector.field(2, ti.f32, shape=25)
         #: 0-D f32: ``keypoint_error``'s largest keypoint distance, pixels.
         self.kp_err = ti.field(ti.f32, shape=())
         #: (25,) f32: KEYPOINT_DEPTH_BEHIND per BODY_25 point (0.04 where not named), metres.
@@ -1174,36 +1178,50 @@ class BodyFitter:
         """``kp_zmax``: per seen keypoint, the median depth of the person pixels with a surface in
         the (2 rad + 1)² window around it (numpy's median: the mean of the two middle values
         for an even count, ranks by (depth, pixel)) plus its ``kp_behind`` plus ``margin``; 0
-        where unseen, off the image or without such pixels, and everywhere when ``on`` is 0."""
+        where unseen, off the image or without such pixels, and everywhere when ``on`` is 0.
+        One thread per (keypoint, window pixel) finds that pixel's rank (a thread per keypoint
+        ranking its whole window took 0.9 ms a frame on an H200)."""
+        side = 2 * rad + 1
         for k in range(25):
-            out = 0.0
+            n = 0
             obs = self.kp_obs[k]
             if on != 0 and obs[2] >= min_conf:
                 u = ti.cast(ti.round(obs[0]), ti.i32)
                 v = ti.cast(ti.round(obs[1]), ti.i32)
-                i0, i1 = ti.max(v - rad, 0), ti.min(v + rad + 1, self.height)
-                j0, j1 = ti.max(u - rad, 0), ti.min(u + rad + 1, self.width)
-                n = 0
-                for i, j in ti.ndrange((i0, i1), (j0, j1)):
-                    if self._func_zmax_pixel(frame, i, j):
-                        n += 1
-                if n > 0:
-                    lo, hi = (n - 1) // 2, n // 2
-                    z_lo, z_hi = 0.0, 0.0
-                    for i, j in ti.ndrange((i0, i1), (j0, j1)):
+                for a in range(side * side):
+                    i, j = v - rad + a // side, u - rad + a % side
+                    if 0 <= i and i < self.height and 0 <= j and j < self.width:
                         if self._func_zmax_pixel(frame, i, j):
-                            za = frame.vertex[i, j][2]
-                            rank = 0
-                            for i2, j2 in ti.ndrange((i0, i1), (j0, j1)):
+                            n += 1
+            self._kp_n[k] = n
+            self._kp_mid[k] = ti.Vector([0.0, 0.0])
+        for k, a in ti.ndrange(25, side * side):
+            n = self._kp_n[k]
+            if n > 0:
+                obs = self.kp_obs[k]
+                u = ti.cast(ti.round(obs[0]), ti.i32)
+                v = ti.cast(ti.round(obs[1]), ti.i32)
+                i, j = v - rad + a // side, u - rad + a % side
+                if 0 <= i and i < self.height and 0 <= j and j < self.width:
+                    if self._func_zmax_pixel(frame, i, j):
+                        za = frame.vertex[i, j][2]
+                        rank = 0
+                        for b in range(side * side):
+                            i2, j2 = v - rad + b // side, u - rad + b % side
+                            if 0 <= i2 and i2 < self.height and 0 <= j2 and j2 < self.width:
                                 if self._func_zmax_pixel(frame, i2, j2):
                                     zb = frame.vertex[i2, j2][2]
                                     if zb < za or (zb == za and i2 * self.width + j2 < i * self.width + j):
                                         rank += 1
-                            if rank == lo:
-                                z_lo = za
-                            if rank == hi:
-                                z_hi = za
-                    out = 0.5 * (z_lo + z_hi) + self.kp_behind[k] + margin
+                        # ranks are distinct: one thread writes each middle value
+                        if rank == (n - 1) // 2:
+                            self._kp_mid[k][0] = za
+                        if rank == n // 2:
+                            self._kp_mid[k][1] = za
+        for k in range(25):
+            out = 0.0
+            if self._kp_n[k] > 0:
+                out = 0.5 * (self._kp_mid[k][0] + self._kp_mid[k][1]) + self.kp_behind[k] + margin
             self.kp_zmax[k] = out
 
     @ti.func
