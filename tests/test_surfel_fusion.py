@@ -135,7 +135,10 @@ def _rigid_motion(t, centre, frames):
 # surface 0.28-0.29 mm; node position median 1.21-1.27 mm, p90 3.2-3.4 mm; node rotation median
 # 1.25-1.33°. The issue asks every node within 1 mm / 0.1°: not met — a node's rotation is fixed
 # only by the few centimetres of surface around it and the as-rigid-as-possible term, and the
-# slide along the body's front is weakly observed. The bounds leave ~40 % over the worst run.
+# slide along the body's front is weakly observed. 40 PCG iterations a step instead of 10 left
+# them as they were (2026-12-24: median 1.22 mm / 1.18°, from the third frame on), so the error
+# lies in the objective's flat directions, not in the solver's convergence (warp_solver's
+# rotation_damping holds them: see its docstring). The bounds leave ~40 % over the worst run.
 TOL_RIGID_SURFACE_MM = 0.5      # mean live-surfel distance to the moved surface
 TOL_RIGID_NODE_MEDIAN_MM = 1.8  # median node position error against the known motion
 TOL_RIGID_NODE_P90_MM = 5.0
