@@ -549,14 +549,14 @@ def _twist_palms(align, clip, brest, c, d, jrest, parents, roles, inv, betas):
     its thumb 43° round from the BVH's, so the BVH's wrist and elbow motion turns the model's hand
     and forearm about the wrong axes (on CMU 131_01 the forearms swung sideways 26–34° past the
     prior's limits, the right hand's side deviation reached 99°; with the twist: forearms inside,
-    the hand 87° — the clip's own wrist channels are that wild). The turn is about the BVH forearm's rest
-    direction; the hand, aligned by the arc from its parent, turns with it (the arc commutes with a
-    rotation about its target when the BVH hand continues the forearm, as CMU's does), and a
-    remainder, if any, is taken at the hand. Needs a thumb joint on both sides with vertices
+    the hand 87° — the clip's own wrist channels are that wild). The turn is about the BVH
+    forearm's rest direction; the hand, aligned by the arc from its parent, turns with it (the arc
+    commutes with a rotation about its target when the BVH hand continues the forearm, as CMU's
+    does), and a remainder, if any, is taken at the hand. Needs a thumb joint on both sides with vertices
     skinned to it and a BVH thumb with an End Site; a side without them is left as it was."""
     names = list(d.joint_names)
     for side in _SIDES:
-        S, U = side.capitalize(), side[0].upper()
+        U = side[0].upper()
         if not all(roles.has(f"{side}_{r}") for r in ("forearm", "hand", "fingers")):
             continue
         fore, hand, fing = (roles.joint(f"{side}_{r}") for r in ("forearm", "hand", "fingers"))
