@@ -364,9 +364,10 @@ class Reconstructor:
                 return STATUS_SKIPPED
             self._lap(info, "body_track")
             self.last_body_residual = res.residual
-            # "track" leaves the body fields posed at its result and measured the keypoint error
+            # "track" leaves the body fields posed at its result and measured the keypoint error;
+            # the joint solve's body is posed here (its fitter holds the frame's keypoints)
             posed = res.keypoint_error is not None
-            if kp is not None and mode != "joint":
+            if kp is not None:
                 if posed:
                     kp_err = res.keypoint_error
                 else:
