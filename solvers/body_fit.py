@@ -230,9 +230,10 @@ class BodyFitOptions:
     keypoint's ray while the camera sees it in front). Measured 2026-12-24 (640×480, 150 frames,
     "track", this 2-core CPU; BENCHMARKS.md), 1e-3 with a 0.15 m margin against off: the CMU walk
     12.99 → 11.41 cm mean of per-frame maxima (8.35 → 7.01 cm and 45 → 25 frames over 10 cm on
-    the core joints; 67 → 72 frames over 10 cm on all joints, at finger ends), the turn 4.58 → 4.50 cm, the wave and the squat unchanged to the digit.
-    With the earlier 0.04 m margin the rows also pulled the side-on turn's far hand — which
-    detectors report though it is behind the torso — onto the front (turn 4.2 → 5.8 cm)."""
+    the core joints; 67 → 72 frames over 10 cm on all joints, at finger ends), the turn 4.58 →
+    4.50 cm, the wave and the squat unchanged to the digit. With the earlier 0.04 m margin the
+    rows also pulled the side-on turn's far hand — which detectors report though it is behind
+    the torso — onto the front (turn 4.2 → 5.8 cm)."""
     keypoint_depth_margin: float = 0.15
     """Metres a reported joint may lie behind the surface seen over its keypoint beyond its
     ``KEYPOINT_DEPTH_BEHIND`` before its depth row acts: about a trunk's thickness, since a
