@@ -14,7 +14,7 @@ from body_reference import fd_jacobian, np_lbs
 from tifusion import SMPLModel
 from tifusion.config import Config
 from tifusion.io import open_sequence
-from tifusion.reconstructor import STATUS_TRACKED, Reconstructor
+from tifusion.reconstructor import STATUS_REINITIALISED, STATUS_TRACKED, Reconstructor
 from tifusion.solvers.body_fit import BodyFitOptions
 from tifusion.solvers.dualquat import np_dq_from_twist, np_dq_mul, np_dq_transform_point
 from tifusion.solvers.joint_motion import JointMotionOptions, body_block_rows, np_huber_edge_weight
@@ -43,7 +43,7 @@ def run(tmp_path_factory):
             hist.append(c.energy_history(rc.engine.solver.last_result.iterations))
 
     r.run(seq, callback=cb)
-    yield {"r": r, "body": body, "gt": seq.gt(), "hist": hist, "infos": infos}
+    yield {"r": r, "body": body, "gt": seq.gt(), "hist": hist, "infos": infos, "seq": seq}
     r.release()
 
 
@@ -260,3 +260,21 @@ def test_on_body_edges_are_reweighted(run):
             else:
                 assert w[j, e] == 1.0
     assert checked > 50 and low > 0
+
+
+def test_keypoint_trigger_refits_in_joint_mode(run, caplog):
+    """The quality monitor's keypoint trigger acts in the joint mode too: the last frame again
+    with its right wrist's keypoint ~1 m (at the person's depth) off the tracked wrist is fitted
+    again ("reinitialised", the reason logged). Last in this file: it changes the run's state."""
+    r, seq = run["r"], run["seq"]
+    fr = seq[FRAMES - 1]
+    assert fr.keypoints is not None
+    kp = np.asarray(fr.keypoints, np.float64).copy()
+    kp[4, 0] += 1.0 * seq.intrinsics.fx / 2.5              # BODY_25 RWrist, ~1 m sideways at ~2.5 m
+    kp[4, 2] = 0.9
+    fr.keypoints = kp
+    with caplog.at_level("INFO", logger="tifusion"):
+        info = r.process(fr)
+    assert info["body_status"] == STATUS_REINITIALISED, info["body_status"]
+    assert r.last_keypoint_error > r.refit_keypoint_m
+    assert any("off the tracked body" in rec.getMessage() for rec in caplog.records)
