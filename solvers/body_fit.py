@@ -209,12 +209,6 @@ class BodyFitOptions:
     """Unitless, in [0, 1.5]. ``track`` with the frame before the last: the warm start (and the
     temporal rows' target) is the last body moved on by this fraction of its last frame-to-frame
     motion (per joint, R = (R₁ R₀ᵀ)^a R₁; translation t₁ + a (t₁ − t₀)); 0 starts at the last body."""
-    track_predict_seen: bool = False
-    """``track_prediction`` per joint by how much of it the camera saw at the last frame: joint
-    j's rotation moves on by a · min(1, s_j / ``TRACK_SEEN_FULL``) of its last motion (s_j its
-    ``joint_seen``; the root and the translation by a), so a hidden limb keeps its rotation
-    relative to its parent (it turns with the body) instead of carrying on the motion it had
-    when it was last seen. Off by default (measured: BENCHMARKS.md)."""
     track_relax: float = 0.0
     """Unitless, in [0, 1]. ``track``'s temporal rows pull a joint the camera does not see
     towards the relaxed pose (``RELAXED_POSE``): its target is the prediction turned a_j of the
@@ -1068,11 +1062,7 @@ class BodyFitter:
         K, B = self.K, self.B
         r1 = Rotation.from_rotvec(x1[: 3 * K].reshape(K, 3))
         r0 = Rotation.from_rotvec(x0[: 3 * K].reshape(K, 3))
-        aj = np.full(K, a)
-        if self.options.track_predict_seen and self.joint_seen is not None:
-            aj = a * np.clip(np.asarray(self.joint_seen, np.float64) / TRACK_SEEN_FULL, 0.0, 1.0)
-            aj[0] = a
-        x1[: 3 * K] = (Rotation.from_rotvec(aj[:, None] * (r1 * r0.inv()).as_rotvec()) * r1).as_rotvec().reshape(-1)
+        x1[: 3 * K] = (Rotation.from_rotvec(a * (r1 * r0.inv()).as_rotvec()) * r1).as_rotvec().reshape(-1)
         x1[3 * K + B:] += a * (x1[3 * K + B:] - x0[3 * K + B:])
         return x1
 

@@ -692,42 +692,6 @@ def test_prediction_continues_the_last_motion(fitter):
     np.testing.assert_array_equal(fitter.predict(x1, None), x1)
 
 
-def test_prediction_by_seen_fraction(fitter):
-    """predict with track_predict_seen: same-axis rotations, so each joint's predicted angle is
-    ang1 + a_j (ang1 − ang0) with a_j = a · min(1, s_j / TRACK_SEEN_FULL) — a joint not seen
-    keeps its last rotation, one seen at half TRACK_SEEN_FULL moves on half as far, a fully seen
-    one as without the option; the root and the translation by a."""
-    from scipy.spatial.transform import Rotation
-
-    from tifusion.solvers.body_fit import TRACK_SEEN_FULL
-
-    K, B = fitter.K, fitter.B
-    a = fitter.options.track_prediction
-    rng = np.random.default_rng(4)
-    axes = rng.normal(size=(K, 3))
-    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    ang0, ang1 = rng.uniform(-1.0, 1.0, K), rng.uniform(-1.0, 1.0, K)
-    x0 = np.r_[(axes * ang0[:, None]).ravel(), rng.normal(size=B), rng.normal(size=3)]
-    x1 = np.r_[(axes * ang1[:, None]).ravel(), rng.normal(size=B), rng.normal(size=3)]
-    seen = np.tile([0.0, 0.5 * TRACK_SEEN_FULL, TRACK_SEEN_FULL, 1.0], K)[:K]
-    frac = np.array([0.0, 0.5, 1.0, 1.0] * K)[:K]
-    frac[0] = 1.0                                        # the root: always the full prediction
-    was, was_seen = fitter.options.track_predict_seen, fitter.joint_seen
-    try:
-        fitter.options.track_predict_seen = True
-        fitter.joint_seen = seen
-        xp = fitter.predict(x1, x0)
-        fitter.joint_seen = None                          # nothing measured yet: as without it
-        x_none = fitter.predict(x1, x0)
-    finally:
-        fitter.options.track_predict_seen, fitter.joint_seen = was, was_seen
-    want = ang1 + a * frac * (ang1 - ang0)
-    got_r = Rotation.from_rotvec(xp[: 3 * K].reshape(K, 3))
-    assert (got_r.inv() * Rotation.from_rotvec(axes * want[:, None])).magnitude().max() < 1e-9
-    np.testing.assert_allclose(xp[3 * K + B:], x1[3 * K + B:] + a * (x1[3 * K + B:] - x0[3 * K + B:]), atol=1e-12)
-    np.testing.assert_allclose(x_none, fitter.predict(x1, x0), atol=0)
-
-
 def test_temporal_target_relaxes_towards_the_relaxed_pose(fitter):
     """track's temporal target: the start's joint rotations (root 0) with track_relax 0; with a,
     each joint on the geodesic from the start to the relaxed pose, a_j of the way (its angle to
