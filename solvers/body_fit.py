@@ -558,7 +558,8 @@ class BodyFitter:
         #: (2, K) f32: per joint, the skinning weight of the body samples seen at ``track``'s
         #: result (row 0) and of all samples (row 1); see ``joint_seen``.
         self._seen_w = ti.field(ti.f32, shape=(2, k))
-        #: (K,) f64: each joint's seen fraction at the last ``track``'s result (None before one).
+        #: (K,) f64: each joint's seen fraction at the last ``track``'s result (measured only
+        #: with ``track_relax`` on, the one user; None otherwise or before a ``track``).
         self.joint_seen = None
         #: (2U + 3K + 75,) f64: ``track``'s one upload (x0, active, rot_mean, keypoints).
         self.stage_in = ti.field(ti.f64, shape=2 * U + 3 * k + 75)
@@ -1120,6 +1121,7 @@ class BodyFitter:
         self._rigid = False
         self._w_kp = o.w_keypoints_fine
         defer = self._fused_ok()                  # the point statistics come with the result
+        seen = bool(o.track_relax > 0.0)          # the seen fractions only serve track_relax
         try:
             self.prepare(frame, use_mask=use_mask, keypoints=keypoints, _uploaded=True, _defer=defer)
             sig = self._sigmas(o.track_sigma_start, o.sigma_end, n)
@@ -1127,7 +1129,7 @@ class BodyFitter:
                 self.iterate(float(sig[it]))
             if n == 0:
                 self.evaluate_current(o.sigma_end)
-            self._kernel_finish(self.body, self._frame, float(o.keypoint_min_confidence))
+            self._kernel_finish(self.body, self._frame, float(o.keypoint_min_confidence), seen)
         except BaseException:
             self._kernel_restore_rot_mean()
             raise
@@ -1142,7 +1144,7 @@ class BodyFitter:
                 pose_from_vector(self.body, self.x_cur)
                 raise
         x, e = out[: self.U].copy(), float(out[self.U])
-        self.joint_seen = out[self.U + 9: self.U + 9 + self.K].copy()
+        self.joint_seen = out[self.U + 9: self.U + 9 + self.K].copy() if seen else None
         kp_err = float(out[self.U + 2]) * self._kp_scale if self.has_keypoints else 0.0
         return BodyFitResult(betas=x[3 * K: 3 * K + B].copy(), pose=x[: 3 * K].copy(),
                              trans=x[3 * K + B:].copy(), residual=e, hypothesis=PREVIOUS,
@@ -1787,9 +1789,10 @@ class BodyFitter:
         self._func_restore_rot_mean()
 
     @ti.kernel
-    def _kernel_finish(self, body: ti.template(), frame: ti.template(), min_conf: ti.f32):
+    def _kernel_finish(self, body: ti.template(), frame: ti.template(), min_conf: ti.f32, seen: ti.template()):
         """``track``'s end in one launch: the body posed at x_cur, the keypoint error there, the
-        small-rotation rows' own target back, and the packed result (x, E, steps, error px)."""
+        small-rotation rows' own target back, and the packed result (x, E, steps, error px; with
+        ``seen``, a compile-time flag, each joint's seen fraction too)."""
         ti_pose_from_vector(body, self.x_cur, False)
         self._func_keypoint_error(body, frame, min_conf)
         self._func_restore_rot_mean()
@@ -1799,7 +1802,8 @@ class BodyFitter:
             st = self.stats[None]
             for c in ti.static(range(6)):
                 self.packed[self.U + 3 + c] = ti.cast(st[c], ti.f64)
-        self._func_joint_seen(body, frame)
+        if ti.static(seen):
+            self._func_joint_seen(body, frame)
 
     @ti.func
     def _func_joint_seen(self, body: ti.template(), frame: ti.template()):

@@ -584,7 +584,16 @@ def test_joint_seen_against_numpy(waving, fitter, model):
 
     seq, gt = waving
     f1 = _frame(seq, seq[1], with_mask=True)
-    res = fitter.track(f1, _x_of(fitter, gt, 0), keypoints=seq[1].keypoints)
+    was = fitter.options.track_relax
+    try:
+        fitter.options.track_relax = 0.0                   # measured only where they are used
+        fitter.track(f1, _x_of(fitter, gt, 0), keypoints=seq[1].keypoints)
+        assert fitter.joint_seen is None
+        fitter.options.track_relax = 0.05
+        fitter.joint_seen = None                           # (so this track's start is not relaxed)
+        res = fitter.track(f1, _x_of(fitter, gt, 0), keypoints=seq[1].keypoints)
+    finally:
+        fitter.options.track_relax = was
     got = np.asarray(fitter.joint_seen, np.float64)
     out = model.forward(res.betas, res.pose, res.trans)
     v, n = out.vertices.astype(np.float64), out.normals.astype(np.float64)
