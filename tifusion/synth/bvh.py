@@ -555,6 +555,8 @@ def _twist_palms(align, clip, brest, c, d, jrest, parents, roles, inv, betas):
     does), and a remainder, if any, is taken at the hand. Needs a thumb joint on both sides with vertices
     skinned to it and a BVH thumb with an End Site; a side without them is left as it was."""
     names = list(d.joint_names)
+    # the BVH's rest world rotations (every channel zero)
+    w_rest, _ = clip.forward_kinematics(np.zeros((1, sum(len(ch) for ch in clip.channels))))
     for side in _SIDES:
         U = side[0].upper()
         if not all(roles.has(f"{side}_{r}") for r in ("forearm", "hand", "fingers")):
@@ -573,7 +575,6 @@ def _twist_palms(align, clip, brest, c, d, jrest, parents, roles, inv, betas):
             continue
         d_bvh = _unit(c @ (end - brest[inv[hand]]))
         # the BVH thumb's tip direction at rest (world rotation of its joint, then the End Site)
-        w_rest, _ = clip.forward_kinematics(np.zeros((1, sum(len(ch) for ch in clip.channels))))
         u_bvh = c @ (w_rest[0, bt] @ clip.end_sites[bt])
         u_bvh = u_bvh - (u_bvh @ d_bvh) * d_bvh
         if np.linalg.norm(u_bvh) < 1e-6:
