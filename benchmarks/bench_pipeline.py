@@ -62,6 +62,8 @@ def main(argv=None):
     ap.add_argument("--cprofile", action="store_true",
                     help="Python's cProfile over the frames after the warm-up: where the host's time goes "
                          "(kernel launches, uploads, reads, numpy); prints the top functions")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a configuration override (e.g. body_fit.track_iterations=5)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -97,7 +99,11 @@ def main(argv=None):
               f"in {time.perf_counter() - t0:.1f} s")
     seq = open_sequence(seq_path)
     use_body = args.body_mode != "none"
-    rec = Reconstructor(Config(), model="builtin", intrinsics=seq.intrinsics, body=use_body,
+    cfg = Config()
+    for item in args.set:
+        key, _, value = item.partition("=")
+        cfg.set(key.strip(), value.strip())
+    rec = Reconstructor(cfg, model="builtin", intrinsics=seq.intrinsics, body=use_body,
                         body_mode=args.body_mode if use_body else "track")
     counter = LaunchCounter()
     synced, plain, launches, reads, first = [], [], [], [], None
@@ -158,7 +164,8 @@ def main(argv=None):
     last = (synced or plain)[-1]
     print(f"\ntifusion full system, {device}, arch {arch}, {args.size}, {args.frames} frames "
           f"({len(synced)} synced + {len(plain)} unsynced after {args.warmup} warm-up), body {args.body_mode}"
-          f"{'' if args.body_nearest == 'auto' else ', body nearest vertices by ' + args.body_nearest}")
+          f"{'' if args.body_nearest == 'auto' else ', body nearest vertices by ' + args.body_nearest}"
+          f"{'' if not args.set else ', ' + ' '.join(args.set)}")
     print(f"| stage | median ms |\n|---|---:|")
     for s, v in med.items():
         print(f"| {s if s != 'total' else 'engine total (synced stages)'} | {v:.2f} |")
@@ -186,7 +193,7 @@ def main(argv=None):
         ti.profiler.print_kernel_profiler_info("count")
     if args.json:
         out = {"device": device, "arch": arch, "size": args.size, "frames": args.frames, "motion": args.motion,
-               "body_mode": args.body_mode, "body_nearest": args.body_nearest, "median_ms": med, "frame_ms_unsynced": frame_ms,
+               "body_mode": args.body_mode, "body_nearest": args.body_nearest, "overrides": args.set, "median_ms": med, "frame_ms_unsynced": frame_ms,
                "launches_per_frame": statistics.median(launches), "reads_per_frame": statistics.median(reads),
                "first_frame_s": first / 1e3, "peak_gpu_mib": peak or None, "status_counts": status,
                "surfels": last.get("surfels"), "nodes": last.get("nodes"),

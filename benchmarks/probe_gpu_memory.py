@@ -19,12 +19,30 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from bench_pipeline import gpu_memory_mb  # noqa: E402
 
 
+def _stack_limit(set_to=None):
+    """The CUDA context's per-thread stack limit in bytes (CU_LIMIT_STACK_SIZE), after setting
+    it to ``set_to`` when given; None where the driver cannot be asked."""
+    import ctypes
+
+    try:
+        lib = ctypes.CDLL("libcuda.so.1")
+        if set_to is not None and lib.cuCtxSetLimit(ctypes.c_int(0), ctypes.c_size_t(set_to)) != 0:
+            return None
+        v = ctypes.c_size_t()
+        return int(v.value) if lib.cuCtxGetLimit(ctypes.byref(v), ctypes.c_int(0)) == 0 else None
+    except OSError:
+        return None
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seq", required=True)
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--device-memory-gb", type=float, default=0.35)   # 0.2 GB: too small (device assert)
     ap.add_argument("--body-mode", default="track")
+    ap.add_argument("--stack-limit", type=int, default=None,
+                    help="set the CUDA per-thread stack limit (bytes) right after ti.init (the driver "
+                         "reserves it for every resident thread of the card; kernels that need more grow it)")
     args = ap.parse_args(argv)
 
     import taichi as ti
@@ -50,6 +68,10 @@ def main(argv=None):
 
     touch()
     mark(f"ti.init (pool {args.device_memory_gb} GB) + one kernel")
+    print(f"CUDA per-thread stack limit after ti.init: {_stack_limit()} bytes")
+    if args.stack_limit is not None:
+        got = _stack_limit(args.stack_limit)
+        mark(f"stack limit set to {args.stack_limit} B (reads {got})")
     seq = open_sequence(args.seq)
     rec = Reconstructor(Config(), model="builtin", intrinsics=seq.intrinsics, body=True, body_mode=args.body_mode)
     mark("Reconstructor built")
@@ -59,7 +81,15 @@ def main(argv=None):
         rec.process(fr)
         if i == 0:
             mark("first frame (body fit)")
+            stack = _stack_limit()
+            print(f"CUDA per-thread stack limit after the first frame: {stack} bytes")
+            if stack and stack > 1024 and _stack_limit(1024) is not None:
+                # the local-memory reservation is stack x resident threads of the whole card;
+                # shrinking the limit shows how much of the first frame's growth it was (a
+                # kernel that needs more grows it again at its next launch)
+                mark("stack limit set back to 1 KiB")
     mark(f"after {args.frames} frames")
+    print(f"CUDA per-thread stack limit at the end: {_stack_limit()} bytes")
     print(f"CUDA_MODULE_LOADING={os.environ.get('CUDA_MODULE_LOADING', '(unset)')}")
     print("| stage | process GPU memory (MiB) | added |\n|---|---:|---:|")
     last = 0.0

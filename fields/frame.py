@@ -155,9 +155,17 @@ class Frame:
         self.fg_best_label = ti.field(ti.i32, shape=())
         self.fg_best_key = ti.field(ti.i64, shape=())
 
-        # stand-ins for the optional upload arguments (an ndarray argument needs an array)
-        self._no_color = np.zeros((1, 1, 3), np.uint8)
-        self._no_mask = np.zeros((1, 1), np.uint8)
+        # the upload's arguments, staged on CUDA (fields.staging: no copy back, no stream waits);
+        # stand-ins for the optional ones (an ndarray argument needs an array), staged once
+        from tifusion.fields.staging import HostToDevice
+
+        shape = (self.height, self.width)
+        self._stage_depth = HostToDevice("Frame.upload depth", shape, np.float32)
+        self._stage_color = HostToDevice("Frame.upload colour", shape + (3,), np.uint8) if self.has_color else None
+        self._stage_mask = HostToDevice("Frame.upload mask", shape, np.uint8)
+        self._stage_none = (HostToDevice("no colour", (1, 1, 3), np.uint8), HostToDevice("no mask", (1, 1), np.uint8))
+        self._no_color = self._stage_none[0].put(np.zeros((1, 1, 3), np.uint8))
+        self._no_mask = self._stage_none[1].put(np.zeros((1, 1), np.uint8))
 
         #: Python-side bookkeeping (never read by a kernel): True once intrinsics were written.
         self.intrinsics_set = False
@@ -215,20 +223,20 @@ class Frame:
                 (on the device: the first upload without one is frame 0).
 
         All arrays go through one ndarray-argument kernel that writes every field: a
-        ``from_numpy`` per field would cost a launch each.
+        ``from_numpy`` per field would cost a launch each. On CUDA the arrays are staged
+        (``fields.staging``): copied asynchronously, with no wait for the device.
         """
         shape = (self.height, self.width)
         depth_np = np.asarray(depth_np)
         if depth_np.shape != shape:
             raise ValueError(f"Frame.upload: depth is {depth_np.shape}, expected {shape}")
-        depth_np = np.ascontiguousarray(depth_np, dtype=np.float32)
         has_color = color_np is not None and self.has_color
         if has_color:
             color_np = np.asarray(color_np)
             if color_np.shape != shape + (3,) or color_np.dtype != np.uint8:
                 raise ValueError(f"Frame.upload: colour must be an {shape + (3,)} uint8 array, got "
                                  f"{color_np.dtype} {color_np.shape}")
-            color_np = np.ascontiguousarray(color_np)
+            color_np = self._stage_color.put(color_np)
         else:
             color_np = self._no_color
         has_mask = mask_np is not None
@@ -240,12 +248,13 @@ class Frame:
                 mask_np = mask_np.view(np.uint8)
             elif mask_np.dtype != np.uint8:
                 mask_np = (mask_np != 0).view(np.uint8)
-            mask_np = np.ascontiguousarray(mask_np)
+            mask_np = self._stage_mask.put(mask_np)
         else:
             mask_np = self._no_mask
         index = -1 if frame_index is None else int(frame_index)
         if frame_index is not None and index < 0:
             raise ValueError(f"Frame.upload: frame_index must be >= 0, not {frame_index}")
+        depth_np = self._stage_depth.put(depth_np)
         self._kernel_upload(depth_np, color_np, mask_np, int(has_color), int(has_mask), index)
         #: the last upload carried a mask (the host's copy of ``has_mask``).
         self.host_has_mask = has_mask

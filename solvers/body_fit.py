@@ -561,8 +561,10 @@ class BodyFitter:
         #: (K,) f64: each joint's seen fraction at the last ``track``'s result (measured only
         #: with ``track_relax`` on, the one user; None otherwise or before a ``track``).
         self.joint_seen = None
-        #: (2U + 3K + 75,) f64: ``track``'s one upload (x0, active, rot_mean, keypoints).
-        self.stage_in = ti.field(ti.f64, shape=2 * U + 3 * k + 75)
+        # ``track``'s one upload (x0, active, rot_mean, keypoints: (2U + 3K + 75,) f64), staged
+        from tifusion.fields.staging import HostToDevice
+
+        self._stage_in = HostToDevice("BodyFitter.track start", (2 * U + 3 * k + 75,), np.float64)
         # runtime scalars of the row kernel
         #: 0-D vec5 f32: (σ data, σ keypoints, keypoint scale s, keypoints on, occlusion margin m).
         self.scales = ti.Vector.field(5, ti.f32, shape=())
@@ -1113,9 +1115,9 @@ class BodyFitter:
         mean = self._temporal_target(x0)
         # one upload (x0, active, the temporal rows' target, keypoints), then launches only
         # until the one read of the result
-        self.stage_in.from_numpy(np.concatenate([x0, self._active_mask(False, not o.track_shape), mean.reshape(-1),
-                                                 kp.reshape(-1).astype(np.float64)]))
-        self._kernel_stage_in(self.options.lm_lambda)
+        staged = self._stage_in.put(np.concatenate([x0, self._active_mask(False, not o.track_shape),
+                                                    mean.reshape(-1), kp.reshape(-1).astype(np.float64)]))
+        self._kernel_stage_in(staged, self.options.lm_lambda)
         self._need_eval = True
         self._w_rot = o.w_track_temporal
         self._rigid = False
@@ -1762,20 +1764,20 @@ class BodyFitter:
                         c_shape, 1, ti.static(1 if rigid else 0), 0, c_kpd, sc)
 
     @ti.kernel
-    def _kernel_stage_in(self, lam: ti.f64):
+    def _kernel_stage_in(self, stage_in: ti.types.ndarray(dtype=ti.f64, ndim=1), lam: ti.f64):
         """Unpack ``stage_in`` (x0, active, the temporal rows' target, keypoints: ``track``'s one
-        upload) and reset the LM state."""
+        upload, staged by ``fields.staging`` on CUDA) and reset the LM state."""
         U = ti.static(self.U)
         K = ti.static(self.K)
         for i in range(U):
-            self.x_cur[i] = self.stage_in[i]
-            self.active[i] = ti.cast(self.stage_in[U + i], ti.i32)
+            self.x_cur[i] = stage_in[i]
+            self.active[i] = ti.cast(stage_in[U + i], ti.i32)
         for j in range(K):
             o = 2 * U + 3 * j
-            self.rot_mean[j] = ti.Vector([self.stage_in[o], self.stage_in[o + 1], self.stage_in[o + 2]], dt=ti.f32)
+            self.rot_mean[j] = ti.Vector([stage_in[o], stage_in[o + 1], stage_in[o + 2]], dt=ti.f32)
         for k in range(25):
             o = 2 * U + 3 * K + 3 * k
-            self.kp_obs[k] = ti.Vector([self.stage_in[o], self.stage_in[o + 1], self.stage_in[o + 2]], dt=ti.f32)
+            self.kp_obs[k] = ti.Vector([stage_in[o], stage_in[o + 1], stage_in[o + 2]], dt=ti.f32)
         for _ in range(1):
             self._func_reset_lm(lam)
 
