@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 _CU_EVENT_DISABLE_TIMING = 0x2
 _driver = None          # the loaded libcuda, False where it cannot be used
+_driver_arch = None     # the Taichi arch it was decided for (a re-init on another arch decides again)
 
 
 class _DeviceArray:
@@ -47,16 +48,17 @@ class _DeviceArray:
 
 def _cuda_driver():
     """libcuda with the entry points used here, or False (not CUDA, not found, turned off)."""
-    global _driver
-    if _driver is not None:
+    global _driver, _driver_arch
+    from taichi.lang import impl
+
+    cfg = impl.current_cfg()
+    if _driver is not None and _driver_arch == cfg.arch:
         return _driver
-    _driver = False
+    _driver, _driver_arch = False, cfg.arch
     if os.environ.get("TIFUSION_STAGED_UPLOAD", "1") == "0":
         return _driver
     try:
-        from taichi.lang import impl
-
-        if impl.current_cfg().arch != ti.cuda:
+        if cfg.arch != ti.cuda:
             return _driver
         lib = ctypes.CDLL("libcuda.so.1")
         vp, sz = ctypes.c_void_p, ctypes.c_size_t
