@@ -58,7 +58,7 @@ def main(argv=None):
         ti.sync()
         rows.append((name, gpu_memory_mb()))
 
-    tifusion.init("cuda", device_memory_GB=args.device_memory_gb)
+    tifusion.init("cuda", device_memory_GB=args.device_memory_gb, cuda_stack_bytes=None)   # the driver default first
     probe = ti.field(ti.f32, shape=4)
 
     @ti.kernel

@@ -74,7 +74,9 @@ def _cuda_driver():
                            ("cuEventCreate", [ctypes.POINTER(vp), ctypes.c_uint]),
                            ("cuEventRecord", [vp, vp]),
                            ("cuEventSynchronize", [vp]),
-                           ("cuEventDestroy_v2", [vp])):
+                           ("cuEventDestroy_v2", [vp]),
+                           ("cuCtxSetLimit", [ctypes.c_int, sz]),
+                           ("cuCtxGetLimit", [ctypes.POINTER(sz), ctypes.c_int])):
             fn = getattr(lib, name)
             fn.argtypes, fn.restype = args, ctypes.c_int
         dev, ctx = ctypes.c_int(0), vp()
@@ -89,6 +91,28 @@ def _cuda_driver():
         log.info("staged uploads off (%s): kernels take host arrays through Taichi's copies", e)
         _driver = False
     return _driver
+
+
+_CU_LIMIT_STACK_SIZE = 0
+
+
+def cuda_stack_limit(set_to: int | None = None) -> int | None:
+    """The CUDA context's per-thread stack limit in bytes, after setting it to ``set_to`` when
+    given; None where the driver is not in use (another arch, staging turned off).
+
+    The driver reserves the limit for every thread the card can hold at once (132 SMs × 2048 on
+    an H100 or H200: 1 KiB, its default, is ~280 MB of device memory) and raises it by itself
+    when a kernel needs more (tifusion's largest need 624 B, measured on an H200), so a small
+    limit at start only gives back what no kernel uses."""
+    lib = _cuda_driver()
+    if not lib:
+        return None
+    _check(lib.cuCtxSetCurrent(lib._tifusion_ctx), "cuCtxSetCurrent")
+    if set_to is not None:
+        _check(lib.cuCtxSetLimit(_CU_LIMIT_STACK_SIZE, int(set_to)), "setting the stack limit")
+    v = ctypes.c_size_t()
+    _check(lib.cuCtxGetLimit(ctypes.byref(v), _CU_LIMIT_STACK_SIZE), "reading the stack limit")
+    return int(v.value)
 
 
 def _check(rc: int, what: str):

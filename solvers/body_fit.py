@@ -196,8 +196,10 @@ class BodyFitOptions:
     camera-facing sample over a person pixel is matched)."""
     pelvis_behind: float = 0.08
     """Hypotheses put the pelvis this far behind the points' centroid along the ray, metres."""
-    track_iterations: int = 8
-    """LM iterations of ``track`` (a frame warm-started from the previous frame's body)."""
+    track_iterations: int = 5
+    """LM iterations of ``track`` (a frame warm-started from the previous frame's body). 5, not
+    the earlier 8: the same joint errors on the four 150-frame evaluations (BENCHMARKS.md,
+    2026-12-24) for 3/8 less of the body's device time."""
     track_sigma_start: float = 0.03
     """Geman–McClure scale of ``track``'s first iteration, metres; it falls geometrically to
     ``sigma_end`` over the iterations (a limb that moved a few centimetres is still pulled in)."""

@@ -19,7 +19,11 @@ def _cuda_available() -> bool:
         return False
 
 
-def init(arch: str = "auto", debug: bool = False, **kwargs) -> str:
+#: CUDA per-thread stack limit set at start, bytes (see ``init``)
+CUDA_STACK_BYTES = 256
+
+
+def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None = CUDA_STACK_BYTES, **kwargs) -> str:
     """Initialise Taichi for tifusion and return the arch that was started ("cuda" or "cpu").
 
     ``arch="auto"`` picks CUDA when the Taichi build has it and a device answers, else CPU,
@@ -27,6 +31,11 @@ def init(arch: str = "auto", debug: bool = False, **kwargs) -> str:
     out-of-range index raises instead of reading garbage. Extra keyword arguments go to
     ``ti.init`` (for example ``device_memory_GB``). Calling it again re-initialises Taichi:
     every field built before is invalid afterwards.
+
+    On CUDA the context's per-thread stack limit is set to ``cuda_stack_bytes`` (default 256;
+    None leaves the driver's 1 KiB): the driver reserves it for every resident thread of the
+    card and raises it by itself for a kernel that needs more, so the default gives back ~100 MB
+    of device memory that no kernel uses (``tifusion.fields.staging.cuda_stack_limit``).
     """
     import taichi as ti  # imported here: `import tifusion` (and numpy-only CLI commands) stay Taichi-free
 
@@ -53,6 +62,13 @@ def init(arch: str = "auto", debug: bool = False, **kwargs) -> str:
         ti.init(arch=ti.cpu, **opts)
     _state["arch"] = chosen
     _state["debug"] = debug
+    if chosen == "cuda" and cuda_stack_bytes is not None:
+        from tifusion.fields.staging import cuda_stack_limit
+
+        try:
+            cuda_stack_limit(int(cuda_stack_bytes))
+        except RuntimeError as exc:     # the driver's default stays: costs memory, not correctness
+            log.warning("tifusion.init: the CUDA stack limit was not set (%s)", exc)
     log.info("tifusion: Taichi started on %s (debug=%s)", chosen, debug)
     if arch == "auto":
         print(f"[tifusion] using {chosen}" + (" (no CUDA device found)" if chosen == "cpu" else ""))
