@@ -110,6 +110,14 @@ class JointMotionOptions:
     maxima over 150 frames); started from the tracked body, the body's own fit re-acquires the
     limb every frame."""
 
+    track_first_iterations: int = 8
+    """LM iterations of that start (``BodyFitter.track``'s ``iterations``). 8, the tracker's
+    count before it dropped to 5 (``BodyFitOptions.track_iterations``): the joint solve's
+    Gauss–Newton steps start from the body converged as the joint mode was measured, and with a
+    5-iteration start one of the joint test's frames rose in E_motion at its second step (by
+    0.07 %); the start's extra iterations cost ~1.5 ms a frame of device time in this mode only.
+    """
+
     def validate(self) -> "JointMotionOptions":
         """Raise ValueError on an out-of-range option; return self."""
         for name in ("lambda_bind", "lambda_body", "huber_delta", "body_damping", "damping_floor"):
@@ -120,6 +128,9 @@ class JointMotionOptions:
             v = getattr(self, name)
             if not (v > 0.0 and math.isfinite(v)):
                 raise ValueError(f"JointMotionOptions.{name} must be finite and > 0, not {v!r}")
+        if not (isinstance(self.track_first_iterations, int) and self.track_first_iterations >= 0):
+            raise ValueError(f"JointMotionOptions.track_first_iterations must be an int >= 0, "
+                             f"not {self.track_first_iterations!r}")
         return self
 
 
@@ -253,7 +264,8 @@ class BodyCoupling:
     def track_start(self, previous, keypoints=None, use_mask=None, before=None) -> np.ndarray:
         """y (U,) of ``BodyFitter.track`` on the warp solver's frame from ``previous``."""
         f = self.fitter
-        res = f.track(self.warp.frame, previous, keypoints=keypoints, use_mask=use_mask, before=before)
+        res = f.track(self.warp.frame, previous, keypoints=keypoints, use_mask=use_mask, before=before,
+                      iterations=self.options.track_first_iterations)
         return np.r_[res.pose, res.betas, res.trans]
 
     def restore_fitter(self) -> None:

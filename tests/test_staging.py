@@ -76,3 +76,20 @@ def test_staged_only_on_cuda():
         np.testing.assert_array_equal(got, a)
     else:                                         # the driver path, not Taichi's copies
         assert stage.staged and got.shape == (3,) and got.dtype == np.float32
+
+
+def test_cuda_stack_limit():
+    """tifusion.init sets the CUDA stack limit low (the driver raises it for a kernel that needs
+    more); off CUDA there is no limit to read."""
+    from taichi.lang import impl
+
+    from tifusion.fields.staging import cuda_stack_limit
+    from tifusion.runtime import CUDA_STACK_BYTES
+
+    if impl.current_cfg().arch != ti.cuda:
+        assert cuda_stack_limit() is None and cuda_stack_limit(512) is None
+        return
+    before = cuda_stack_limit()
+    assert CUDA_STACK_BYTES <= before < 1024           # 256 at init, grown only by kernels' needs
+    assert cuda_stack_limit(before + 64) == before + 64
+    cuda_stack_limit(before)

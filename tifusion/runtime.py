@@ -67,7 +67,7 @@ def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None =
 
         try:
             cuda_stack_limit(int(cuda_stack_bytes))
-        except RuntimeError as exc:     # the driver's default stays: costs memory, not correctness
+        except Exception as exc:        # the driver's default stays: costs memory, not correctness
             log.warning("tifusion.init: the CUDA stack limit was not set (%s)", exc)
     log.info("tifusion: Taichi started on %s (debug=%s)", chosen, debug)
     if arch == "auto":
