@@ -223,6 +223,11 @@ class BodyFitOptions:
     2026-12-24 at 640×480 over 150 frames (BENCHMARKS.md): a = 0.05 leaves the wave as it was,
     but the turn's hidden feet keep their yaw (their heels are seen) and the squat's forward arms
     and the CMU walk's limbs get worse (walk 17.8 cm mean of per-frame maxima)."""
+    track_hidden_temporal: float = 1.0
+    """Unitless, >= 1: ``track``'s temporal row weight of a joint the camera does not see is
+    ``w_track_temporal`` × (1 + (this − 1) · h_j), h_j = max(0, 1 − s_j / ``TRACK_SEEN_FULL``)
+    with s_j its seen fraction at the last frame's result (as ``track_relax``): a hidden limb is
+    held where it was, a seen one stays as free as before. 1: off."""
     w_keypoint_depth: float = 1e-3
     """Weight of the one-sided keypoint depth rows, m⁻² (0: off): per seen BODY_25 point
     (confidence ≥ ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z the
@@ -263,6 +268,8 @@ class BodyFitOptions:
                 raise ValueError(f"BodyFitOptions.{name} must be finite and > 0, not {v!r}")
         if not (math.isfinite(self.track_prediction) and 0.0 <= self.track_prediction <= 1.5):
             raise ValueError(f"BodyFitOptions.track_prediction must be in [0, 1.5], not {self.track_prediction!r}")
+        if not (math.isfinite(self.track_hidden_temporal) and self.track_hidden_temporal >= 1.0):
+            raise ValueError(f"BodyFitOptions.track_hidden_temporal must be >= 1, not {self.track_hidden_temporal!r}")
         if not (math.isfinite(self.track_relax) and 0.0 <= self.track_relax <= 1.0):
             raise ValueError(f"BodyFitOptions.track_relax must be in [0, 1], not {self.track_relax!r}")
         for name in ("w_data_to_body", "w_body_to_data", "w_keypoints", "w_keypoints_fine", "w_joint_limit",
@@ -435,6 +442,10 @@ class BodyFitter:
         self.prior_mean_f = ti.Vector.field(3, ti.f32, shape=k)
         self.prior_mean_f.from_numpy(self.prior_mean.astype(np.float32))
         self._w_rot = self.options.w_small_rotation
+        #: (K,) f32: per-joint factor of the small-rotation / temporal rows' weight (1 outside
+        #: ``track``; there 1 + (track_hidden_temporal − 1) · h_j, see the option).
+        self.temporal_scale = ti.field(ti.f32, shape=k)
+        self.temporal_scale.fill(1.0)
         #: (25,) i32: BODY_25 point → joint / template vertex (−1 none).
         self.kp_joint = ti.field(ti.i32, shape=25)
         self.kp_vertex = ti.field(ti.i32, shape=25)
@@ -563,10 +574,11 @@ class BodyFitter:
         #: (K,) f64: each joint's seen fraction at the last ``track``'s result (measured only
         #: with ``track_relax`` on, the one user; None otherwise or before a ``track``).
         self.joint_seen = None
-        # ``track``'s one upload (x0, active, rot_mean, keypoints: (2U + 3K + 75,) f64), staged
+        # ``track``'s one upload (x0, active, rot_mean, keypoints, temporal scales: (2U + 4K + 75,)
+        # f64), staged
         from tifusion.fields.staging import HostToDevice
 
-        self._stage_in = HostToDevice("BodyFitter.track start", (2 * U + 3 * k + 75,), np.float64)
+        self._stage_in = HostToDevice("BodyFitter.track start", (2 * U + 4 * k + 75,), np.float64)
         # runtime scalars of the row kernel
         #: 0-D vec5 f32: (σ data, σ keypoints, keypoint scale s, keypoints on, occlusion margin m).
         self.scales = ti.Vector.field(5, ti.f32, shape=())
@@ -1117,15 +1129,18 @@ class BodyFitter:
         mean = self._temporal_target(x0)
         # one upload (x0, active, the temporal rows' target, keypoints), then launches only
         # until the one read of the result
+        scale = np.ones(K)
+        if o.track_hidden_temporal != 1.0 and self.joint_seen is not None:
+            scale += (o.track_hidden_temporal - 1.0) * self.relax_fractions()
         staged = self._stage_in.put(np.concatenate([x0, self._active_mask(False, not o.track_shape),
-                                                    mean.reshape(-1), kp.reshape(-1).astype(np.float64)]))
+                                                    mean.reshape(-1), kp.reshape(-1).astype(np.float64), scale]))
         self._kernel_stage_in(staged, self.options.lm_lambda)
         self._need_eval = True
         self._w_rot = o.w_track_temporal
         self._rigid = False
         self._w_kp = o.w_keypoints_fine
         defer = self._fused_ok()                  # the point statistics come with the result
-        seen = bool(o.track_relax > 0.0)          # the seen fractions only serve track_relax
+        seen = bool(o.track_relax > 0.0 or o.track_hidden_temporal != 1.0)   # their only users
         try:
             self.prepare(frame, use_mask=use_mask, keypoints=keypoints, _uploaded=True, _defer=defer)
             sig = self._sigmas(o.track_sigma_start, o.sigma_end, n)
@@ -1478,8 +1493,8 @@ class BodyFitter:
                 a = (r - base_small) % 3
                 if j > 0:
                     res = body.pose[j][a] - self.rot_mean[j][a]
-                    w = c_small
-                    e = c_small * res * res
+                    w = c_small * self.temporal_scale[j]
+                    e = w * res * res
                     kind = 4
             else:
                 bi = r - base_shape
@@ -1780,6 +1795,8 @@ class BodyFitter:
         for k in range(25):
             o = 2 * U + 3 * K + 3 * k
             self.kp_obs[k] = ti.Vector([stage_in[o], stage_in[o + 1], stage_in[o + 2]], dt=ti.f32)
+        for j in range(K):
+            self.temporal_scale[j] = ti.cast(stage_in[2 * U + 3 * K + 75 + j], ti.f32)
         for _ in range(1):
             self._func_reset_lm(lam)
 
@@ -1787,6 +1804,7 @@ class BodyFitter:
     def _func_restore_rot_mean(self):
         for j in range(self.K):
             self.rot_mean[j] = self.prior_mean_f[j]
+            self.temporal_scale[j] = 1.0
 
     @ti.kernel
     def _kernel_restore_rot_mean(self):

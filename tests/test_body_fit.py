@@ -731,3 +731,46 @@ def test_temporal_target_relaxes_towards_the_relaxed_pose(fitter):
             np.testing.assert_allclose((relaxed[1:] * r.inv()).magnitude(), (1 - aj) * phi[1:], atol=1e-9)
     finally:
         fitter.options.track_relax, fitter.joint_seen = keep
+
+
+def test_hidden_joints_temporal_weight(waving, fitter, model):
+    """track_hidden_temporal: the temporal rows' weight of joint j is w_track_temporal × (1 + (f − 1)
+    h_j), h_j = clip(1 − s_j / TRACK_SEEN_FULL, 0, 1) from the last result's seen fractions: the
+    factors ``track`` stages, and the rows' weights, against that formula in float64; after a whole
+    ``track`` every factor is 1 again (the fit's small-rotation rows are unscaled)."""
+    from tifusion.solvers.body_fit import TRACK_SEEN_FULL
+
+    seq, gt = waving
+    K = fitter.K
+    f1 = _frame(seq, seq[1], with_mask=True)
+    x = _x_of(fitter, gt, 0)
+    was_opt, was_seen = fitter.options, fitter.joint_seen
+    rng = np.random.default_rng(11)
+    seen = rng.uniform(0.0, 0.5, K)
+    seen[:3] = (0.0, TRACK_SEEN_FULL, 0.1)
+    want = 1.0 + 6.0 * np.clip(1.0 - seen / TRACK_SEEN_FULL, 0.0, 1.0)
+    try:
+        fitter.options = dataclasses.replace(was_opt, track_hidden_temporal=7.0)
+        fitter.joint_seen = seen
+        fitter._kernel_finish = lambda *a, **k: None    # stop before the finish resets the factors
+        try:
+            fitter.track(f1, x, iterations=0)
+        finally:
+            del fitter._kernel_finish
+        np.testing.assert_allclose(fitter.temporal_scale.to_numpy(), want, rtol=1e-6)
+        fitter._w_rot = fitter.options.w_track_temporal
+        fitter.evaluate_current(0.02)
+        rows = fitter.rows_numpy()
+        base = rows["P_cap"] + rows["V"] + fitter.n_kp_rows + 3 * K
+        wgt = rows["wgt"][base: base + 3 * K].reshape(K, 3).astype(np.float64)
+        np.testing.assert_allclose(wgt[1:], (fitter.options.w_track_temporal * want[1:])[:, None] * np.ones(3),
+                                   rtol=1e-6)
+        assert np.all(wgt[0] == 0.0)                     # the root has no temporal row
+        fitter.joint_seen = seen
+        fitter.track(f1, x, iterations=1)
+        assert np.all(fitter.temporal_scale.to_numpy() == 1.0)
+        assert fitter.joint_seen is not None and fitter.joint_seen.shape == (K,)   # measured again
+    finally:
+        fitter.options, fitter.joint_seen = was_opt, was_seen
+        fitter.temporal_scale.fill(1.0)
+        fitter._w_rot = was_opt.w_small_rotation
