@@ -225,9 +225,13 @@ class BodyFitOptions:
     and the CMU walk's limbs get worse (walk 17.8 cm mean of per-frame maxima)."""
     track_hidden_temporal: float = 1.0
     """Unitless, >= 1: ``track``'s temporal row weight of a joint the camera does not see is
-    ``w_track_temporal`` × (1 + (this − 1) · h_j), h_j = max(0, 1 − s_j / ``TRACK_SEEN_FULL``)
-    with s_j its seen fraction at the last frame's result (as ``track_relax``): a hidden limb is
-    held where it was, a seen one stays as free as before. 1: off."""
+    ``w_track_temporal`` × (1 + (this − 1) · h_j), h_j = max(0, 1 − s_j / s_full) with s_j its
+    seen fraction at the last frame's result (as ``track_relax``) and s_full
+    ``track_hidden_seen_full``: a hidden limb is held where it was, a seen one stays as free as
+    before. 1: off."""
+    track_hidden_seen_full: float = TRACK_SEEN_FULL
+    """Unitless, in (0, 1]: the seen fraction from which ``track_hidden_temporal`` no longer
+    applies (it applies fully at 0)."""
     w_keypoint_depth: float = 1e-3
     """Weight of the one-sided keypoint depth rows, m⁻² (0: off): per seen BODY_25 point
     (confidence ≥ ``keypoint_min_confidence``), energy w·conf·max(0, z − z_max)² with z the
@@ -268,6 +272,8 @@ class BodyFitOptions:
                 raise ValueError(f"BodyFitOptions.{name} must be finite and > 0, not {v!r}")
         if not (math.isfinite(self.track_prediction) and 0.0 <= self.track_prediction <= 1.5):
             raise ValueError(f"BodyFitOptions.track_prediction must be in [0, 1.5], not {self.track_prediction!r}")
+        if not (math.isfinite(self.track_hidden_seen_full) and 0.0 < self.track_hidden_seen_full <= 1.0):
+            raise ValueError(f"BodyFitOptions.track_hidden_seen_full must be in (0, 1], not {self.track_hidden_seen_full!r}")
         if not (math.isfinite(self.track_hidden_temporal) and self.track_hidden_temporal >= 1.0):
             raise ValueError(f"BodyFitOptions.track_hidden_temporal must be >= 1, not {self.track_hidden_temporal!r}")
         if not (math.isfinite(self.track_relax) and 0.0 <= self.track_relax <= 1.0):
@@ -1099,12 +1105,13 @@ class BodyFitter:
         mean[0] = 0.0
         return mean
 
-    def relax_fractions(self) -> np.ndarray:
-        """(K,) in [0, 1]: how far ``track_relax`` applies to each joint, 1 − s_j / TRACK_SEEN_FULL
-        clipped (s_j = ``joint_seen``); 0 for every joint before a ``track`` measured them."""
+    def relax_fractions(self, seen_full: float = TRACK_SEEN_FULL) -> np.ndarray:
+        """(K,) in [0, 1]: how hidden each joint is, 1 − s_j / ``seen_full`` clipped (s_j =
+        ``joint_seen``; ``track_relax`` uses TRACK_SEEN_FULL); 0 for every joint before a
+        ``track`` measured them."""
         if self.joint_seen is None:
             return np.zeros(self.K)
-        return np.clip(1.0 - np.asarray(self.joint_seen, np.float64) / TRACK_SEEN_FULL, 0.0, 1.0)
+        return np.clip(1.0 - np.asarray(self.joint_seen, np.float64) / float(seen_full), 0.0, 1.0)
 
     def track(self, frame, previous, keypoints=None, use_mask=None, iterations=None, before=None) -> BodyFitResult:
         """The body in a preprocessed ``frame``, warm-started from the previous frame's.
@@ -1131,7 +1138,7 @@ class BodyFitter:
         # until the one read of the result
         scale = np.ones(K)
         if o.track_hidden_temporal != 1.0 and self.joint_seen is not None:
-            scale += (o.track_hidden_temporal - 1.0) * self.relax_fractions()
+            scale += (o.track_hidden_temporal - 1.0) * self.relax_fractions(o.track_hidden_seen_full)
         staged = self._stage_in.put(np.concatenate([x0, self._active_mask(False, not o.track_shape),
                                                     mean.reshape(-1), kp.reshape(-1).astype(np.float64), scale]))
         self._kernel_stage_in(staged, self.options.lm_lambda)

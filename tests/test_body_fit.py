@@ -735,11 +735,9 @@ def test_temporal_target_relaxes_towards_the_relaxed_pose(fitter):
 
 def test_hidden_joints_temporal_weight(waving, fitter, model):
     """track_hidden_temporal: the temporal rows' weight of joint j is w_track_temporal × (1 + (f − 1)
-    h_j), h_j = clip(1 − s_j / TRACK_SEEN_FULL, 0, 1) from the last result's seen fractions: the
+    h_j), h_j = clip(1 − s_j / s_full, 0, 1) from the last result's seen fractions: the
     factors ``track`` stages, and the rows' weights, against that formula in float64; after a whole
     ``track`` every factor is 1 again (the fit's small-rotation rows are unscaled)."""
-    from tifusion.solvers.body_fit import TRACK_SEEN_FULL
-
     seq, gt = waving
     K = fitter.K
     f1 = _frame(seq, seq[1], with_mask=True)
@@ -747,10 +745,11 @@ def test_hidden_joints_temporal_weight(waving, fitter, model):
     was_opt, was_seen = fitter.options, fitter.joint_seen
     rng = np.random.default_rng(11)
     seen = rng.uniform(0.0, 0.5, K)
-    seen[:3] = (0.0, TRACK_SEEN_FULL, 0.1)
-    want = 1.0 + 6.0 * np.clip(1.0 - seen / TRACK_SEEN_FULL, 0.0, 1.0)
+    s_full = 0.2
+    seen[:3] = (0.0, s_full, 0.1)
+    want = 1.0 + 6.0 * np.clip(1.0 - seen / s_full, 0.0, 1.0)
     try:
-        fitter.options = dataclasses.replace(was_opt, track_hidden_temporal=7.0)
+        fitter.options = dataclasses.replace(was_opt, track_hidden_temporal=7.0, track_hidden_seen_full=s_full)
         fitter.joint_seen = seen
         fitter._kernel_finish = lambda *a, **k: None    # stop before the finish resets the factors
         try:
