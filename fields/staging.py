@@ -18,7 +18,8 @@ On any other arch, or where the driver cannot be reached, ``put`` returns the ho
 (C-contiguous, the dtype asked for): the CPU backend reads host memory directly, and the CUDA
 fallback is Taichi's own copying path. ``TIFUSION_STAGED_UPLOAD=0`` turns the staging off.
 
-The kernel must only *read* such an argument: writes would land in the device buffer and never
+The buffers live until ``release()`` (or the process's end): a few megabytes per 640×480 frame
+container. The kernel must only *read* such an argument: writes would land in the device buffer and never
 come back (with the numpy fallback they would, so results would differ by arch).
 """
 
