@@ -20,17 +20,13 @@ from bench_pipeline import gpu_memory_mb  # noqa: E402
 
 
 def _stack_limit(set_to=None):
-    """The CUDA context's per-thread stack limit in bytes (CU_LIMIT_STACK_SIZE), after setting
-    it to ``set_to`` when given; None where the driver cannot be asked."""
-    import ctypes
+    """The CUDA stack limit in bytes (``tifusion.fields.staging.cuda_stack_limit``), after
+    setting it to ``set_to`` when given; None where the driver refused."""
+    from tifusion.fields.staging import cuda_stack_limit
 
     try:
-        lib = ctypes.CDLL("libcuda.so.1")
-        if set_to is not None and lib.cuCtxSetLimit(ctypes.c_int(0), ctypes.c_size_t(set_to)) != 0:
-            return None
-        v = ctypes.c_size_t()
-        return int(v.value) if lib.cuCtxGetLimit(ctypes.byref(v), ctypes.c_int(0)) == 0 else None
-    except OSError:
+        return cuda_stack_limit(set_to)
+    except RuntimeError:
         return None
 
 

@@ -56,8 +56,6 @@ def _cuda_driver():
     if _driver is not None and _driver_arch == cfg.arch:
         return _driver
     _driver, _driver_arch = False, cfg.arch
-    if os.environ.get("TIFUSION_STAGED_UPLOAD", "1") == "0":
-        return _driver
     try:
         if cfg.arch != ti.cuda:
             return _driver
@@ -99,7 +97,7 @@ _CU_LIMIT_STACK_SIZE = 0
 
 def cuda_stack_limit(set_to: int | None = None) -> int | None:
     """The CUDA context's per-thread stack limit in bytes, after setting it to ``set_to`` when
-    given; None where the driver is not in use (another arch, staging turned off).
+    given; None where the driver is not in use (another arch, no driver).
 
     The driver reserves the limit for every thread the card can hold at once (132 SMs × 2048 on
     an H100 or H200: 1 KiB, its default, is ~280 MB of device memory) and raises it by itself
@@ -132,7 +130,7 @@ class HostToDevice:
         self.shape = tuple(int(s) for s in shape)
         self.dtype = np.dtype(dtype)
         self.nbytes = int(np.prod(self.shape)) * self.dtype.itemsize
-        self._lib = _cuda_driver()
+        self._lib = _cuda_driver() if os.environ.get("TIFUSION_STAGED_UPLOAD", "1") != "0" else False
         self._dev = self._host = self._event = None
         if self._lib and self.nbytes > 0:
             lib = self._lib
