@@ -29,14 +29,18 @@ import numpy as np
 
 
 class LaunchCounter:
-    """Counts Taichi kernel launches and field host reads while ``on``."""
+    """Counts Taichi kernel launches and field host reads while ``on``, and the seconds the host
+    spent blocked in those reads and in ``ti.sync`` (``wait_s``: the device's backlog at each
+    wait; the rest of a frame's wall time is the host's own work, launches included)."""
 
     def __init__(self):
+        import taichi
         from taichi.lang import kernel_impl
         from taichi.lang.matrix import MatrixField
         from taichi.lang.field import ScalarField
 
         self.launches = self.reads = 0
+        self.wait_s = 0.0
         self.on = False
         call = kernel_impl.Kernel.__call__
         counter = self
@@ -47,20 +51,26 @@ class LaunchCounter:
             return call(kself, *a, **k)
 
         kernel_impl.Kernel.__call__ = counted_call
+
+        def timed(orig, is_read):
+            def wrapper(*a, **k):
+                if not counter.on:
+                    return orig(*a, **k)
+                if is_read:
+                    counter.reads += 1
+                counter.on = False
+                t0 = time.perf_counter()
+                try:
+                    return orig(*a, **k)
+                finally:
+                    counter.wait_s += time.perf_counter() - t0
+                    counter.on = True
+            return wrapper
+
         for cls in (ScalarField, MatrixField):
             for name in ("__getitem__", "to_numpy"):
-                orig = getattr(cls, name)
-
-                def counted(fself, *a, _orig=orig, **k):
-                    if counter.on:
-                        counter.reads += 1
-                    was, counter.on = counter.on, False
-                    try:
-                        return _orig(fself, *a, **k)
-                    finally:
-                        counter.on = was
-
-                setattr(cls, name, counted)
+                setattr(cls, name, timed(getattr(cls, name), True))
+        taichi.sync = timed(taichi.sync, False)
 
 
 def main(argv=None):
@@ -109,7 +119,7 @@ def main(argv=None):
     cfg = Config()
     fusion = SurfelFusion(cfg, seq.intrinsics, profile=not args.no_profile)
     counter = LaunchCounter()
-    rows, launches, reads, unsynced = [], [], [], []
+    rows, launches, reads, unsynced, waits = [], [], [], [], []
     for i, fr in enumerate(seq.frames(prefetch=4)):
         if i >= args.frames:
             break
@@ -117,6 +127,7 @@ def main(argv=None):
         plain = args.no_profile or (not args.synced_only and i % 2 == 1)
         fusion.profile = not plain
         counter.launches = counter.reads = 0
+        counter.wait_s = 0.0
         counter.on = True
         t_frame = time.perf_counter()
         info = fusion.process(fr)
@@ -128,6 +139,8 @@ def main(argv=None):
             (unsynced if plain else rows).append(info)
             launches.append(counter.launches)
             reads.append(counter.reads)
+            if plain:
+                waits.append(1e3 * counter.wait_s)
     stages = ["upload", "preprocess", "rigid_icp", "warp_solve", "fusion", "graph", "total"]
     if not rows:
         rows = unsynced
@@ -152,6 +165,10 @@ def main(argv=None):
     print(f"frames/s {1e3 / head:.1f} (from {'the unsynced' if 'total_unsynced' in med else 'the'} total); surfels {last['surfels']}, nodes {last['nodes']}; "
           f"kernel launches per frame {statistics.median(launches):.0f}, host reads per frame "
           f"{statistics.median(reads):.0f}")
+    if waits:
+        w = statistics.median(waits)
+        print(f"unsynced frames: the host blocked {w:.3f} ms a frame in its reads and syncs (the device's "
+              f"backlog there), busy {head - w:.3f} ms (its own work, launches included)")
     print(f"memory: surfel model at capacity {surfel_mb + node_mb:.1f} MB "
           f"({cfg.capacity.surfels} surfels, {cfg.capacity.nodes} nodes); TSDF over the live bounding box "
           f"{vox[0]}x{vox[1]}x{vox[2]} at 5 mm: {tsdf_mb:.1f} MB")
@@ -159,6 +176,7 @@ def main(argv=None):
         with open(args.json, "w") as fh:
             json.dump(dict(device=device, arch=arch, medians=med, launches=launches, reads=reads,
                            surfels=last["surfels"], nodes=last["nodes"], tsdf_mb=tsdf_mb,
+                           host_blocked_ms_unsynced=statistics.median(waits) if waits else None,
                            surfel_model_mb=surfel_mb + node_mb), fh, indent=1)
     ti.sync()
     return 0

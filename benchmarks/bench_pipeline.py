@@ -7,7 +7,9 @@ Runs ``tifusion.Reconstructor`` over a generated sequence (clothing, held object
 Kinect noise) read from disk with prefetching, exactly as ``tifusion reconstruct`` does, and
 prints per-stage medians (the engine's stages synced per stage on every other frame, the body
 stage), the median whole-frame time of the frames run without stage syncs (what a user sees),
-frames per second, kernel launches and host reads per frame, and the process's peak GPU memory
+frames per second, kernel launches and host reads per frame, the time the host spent blocked in
+those reads and in syncs on the unsynced frames (the device's backlog: the rest of a frame is
+the host's own work, so the split says which side bounds the frame), and the process's peak GPU memory
 (``nvidia-smi``, the whole process: Taichi's memory pool included). The first ``--warmup``
 frames (kernel compilation, the first-frame body fit) are left out of the medians; the first
 frame's fit is reported on its own.
@@ -107,6 +109,7 @@ def main(argv=None):
                         body_mode=args.body_mode if use_body else "track")
     counter = LaunchCounter()
     synced, plain, launches, reads, first = [], [], [], [], None
+    waits = []          # unsynced frames: ms the host spent blocked in reads and syncs
     peak = 0.0
     prof = None
     if args.cprofile:
@@ -125,6 +128,7 @@ def main(argv=None):
         unsynced = i % 2 == 1
         rec.engine.profile = not unsynced
         counter.launches = counter.reads = 0
+        counter.wait_s = 0.0
         counter.on = True
         t0 = time.perf_counter()
         info = rec.process(fr)
@@ -143,6 +147,8 @@ def main(argv=None):
             (plain if unsynced else synced).append(info)
             launches.append(counter.launches)
             reads.append(counter.reads)
+            if unsynced:
+                waits.append(1e3 * counter.wait_s)
         if i % 25 == 0 and arch == "cuda":
             m = gpu_memory_mb()
             if m is not None:
@@ -173,6 +179,10 @@ def main(argv=None):
     print(f"frames/s {1e3 / frame_ms:.1f}; kernel launches per frame {statistics.median(launches):.0f}; "
           f"host reads per frame {statistics.median(reads):.0f}; first frame (compile + body fit) {first / 1e3:.1f} s; "
           f"whole run {elapsed:.1f} s")
+    if waits:
+        w = statistics.median(waits)
+        print(f"unsynced frames: the host blocked {w:.2f} ms a frame in its reads and syncs (the device's "
+              f"backlog there), busy {frame_ms - w:.2f} ms (its own work, launches included)")
     print(f"surfels {last.get('surfels')}, nodes {last.get('nodes')}; body status counts {status}")
     if peak:
         print(f"peak GPU memory of the process (nvidia-smi) {peak:.0f} MiB")
@@ -195,7 +205,8 @@ def main(argv=None):
         out = {"device": device, "arch": arch, "size": args.size, "frames": args.frames, "motion": args.motion,
                "body_mode": args.body_mode, "body_nearest": args.body_nearest, "overrides": args.set, "median_ms": med, "frame_ms_unsynced": frame_ms,
                "launches_per_frame": statistics.median(launches), "reads_per_frame": statistics.median(reads),
-               "first_frame_s": first / 1e3, "peak_gpu_mib": peak or None, "status_counts": status,
+               "first_frame_s": first / 1e3,
+               "host_blocked_ms_unsynced": statistics.median(waits) if waits else None, "peak_gpu_mib": peak or None, "status_counts": status,
                "surfels": last.get("surfels"), "nodes": last.get("nodes"),
                "per_frame": [{k: v for k, v in r.items() if isinstance(v, (int, float))} for r in synced + plain]}
         pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
