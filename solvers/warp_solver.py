@@ -68,11 +68,13 @@ linearisation (1: block zeroing, correspondences, both terms' energies, rhs and 
 top-level loops of one kernel), PCG's set-up with its first iterations (1; the two-task
 iteration, ``PCGSolver._func_iteration_cg2``), the remaining iterations in launches of
 ``pcg_unroll`` (constructor; on CUDA all of them go into the first launch) and the copy of the
-solution with the twist update (1): three launches a step on CUDA, where each Python-side launch
-costs tens of microseconds and a top-level loop inside one a few; 12 on the CPU with the
-default 10 PCG iterations (unrolled copies cost compilation time there and buy nothing). After
-the loop: one more linearisation for the final energy (no assembly) and one kernel that
-re-warps the live surfels and nodes with the final transforms.
+solution with the twist update (1, or, without a coupled solver, none: the update's tasks then
+open the next linearisation's launch, ``_kernel_update_linearize``): two launches a step on
+CUDA, where each Python-side launch costs tens of microseconds and a top-level loop inside one
+a few; 11 on the CPU with the default 10 PCG iterations (unrolled copies cost compilation time
+there and buy nothing). After the loop: one more linearisation for the final energy (no
+assembly; with the last update folded in) and one kernel that re-warps the live surfels and
+nodes with the final transforms.
 The Python loop only launches kernels; the one host read is the report at the end. (PCG is
 driven through ``PCGSolver``'s fused kernels rather than ``PCGSolver.solve``, which ends with a
 host read of its result.) Surfel and node counts are read on the device.
@@ -366,6 +368,10 @@ class WarpSolver:
             raise ValueError(f"WarpSolver: pcg_unroll must be >= 1 or None, not {pcg_unroll}")
         #: PCG iterations per launch (0: all of a step's).
         self.pcg_unroll = int(pcg_unroll)
+        #: without a coupling, each step's update runs in the next linearisation's launch
+        #: (``_kernel_update_linearize``: one launch a step fewer); False keeps them apart (the
+        #: baseline; a benchmark may turn it off by ``TIFUSION_FOLD_UPDATES=0``).
+        self.fold_updates = os.environ.get("TIFUSION_FOLD_UPDATES", "1") != "0"
         self.last_result: WarpSolverResult | None = None
         n_cap = graph.capacity
         s_cap = surfels.capacity
@@ -615,6 +621,24 @@ class WarpSolver:
         """Energies (and, with ``assemble``, JᵀWJ and −JᵀWr) at the current transforms; ``it`` is
         the history slot (0 starts a solve). ``zero_blocks``: first zero the matrix's stored
         blocks, keeping its pattern (the matrix's ``zero_values`` folded into this launch)."""
+        self._func_linearize(frame, it, assemble, lam_data, lam_reg, sigma, max_dist, min_dot, c_min, only_fg,
+                             mu_rot, zero_blocks)
+
+    @ti.kernel
+    def _kernel_update_linearize(self, n_pcg: ti.i32, tol2: ti.f64, frame: ti.template(), it: ti.i32,
+                                 assemble: ti.i32, lam_data: ti.f32, lam_reg: ti.f32, sigma: ti.f32,
+                                 max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
+                                 mu_rot: ti.f32, zero_blocks: ti.i32):
+        """``_kernel_step_end`` (the step's update) then ``_kernel_linearize`` at the new
+        transforms, in one launch: their tasks run in the same order as the two launches'."""
+        self._func_step_end(n_pcg, tol2)
+        self._func_linearize(frame, it, assemble, lam_data, lam_reg, sigma, max_dist, min_dot, c_min, only_fg,
+                             mu_rot, zero_blocks)
+
+    @ti.func
+    def _func_linearize(self, frame: ti.template(), it, assemble, lam_data, lam_reg, sigma, max_dist, min_dot,
+                        c_min, only_fg, mu_rot, zero_blocks):
+        """``_kernel_linearize``'s body (top-level statements and loops: the caller's tasks)."""
         G = self.graph
         if it == 0:
             self.iterations[None] = 0
@@ -664,6 +688,11 @@ class WarpSolver:
     def _kernel_step_end(self, n_pcg: ti.i32, tol2: ti.f64):
         """Close the PCG after its iteration ``n_pcg``, the solution into ``twist``, then
         q̂_k ← normalise(dq_from_twist(ξ_k) q̂_k)."""
+        self._func_step_end(n_pcg, tol2)
+
+    @ti.func
+    def _func_step_end(self, n_pcg, tol2):
+        """``_kernel_step_end``'s body (top-level loops)."""
         self.pcg._func_close_cg2(n_pcg, tol2, 1)
         G = self.graph
         for k in range(ti.static(self.twist.shape[0])):
@@ -673,9 +702,10 @@ class WarpSolver:
                 G.dq[k] = ti_dq_normalize(ti_dq_mul(ti_dq_from_twist(self.twist[k]), G.dq[k]))
         self.iterations[None] += 1
 
-    def _step(self, o: "WarpSolverOptions") -> None:
+    def _step(self, o: "WarpSolverOptions", update: bool = True) -> None:
         """One Gauss–Newton step after the linearisation: PCG in launches of ``pcg_unroll``
-        iterations, then the update. Launches only."""
+        iterations, then (``update``) the update. Launches only. ``update=False`` leaves the
+        update to the caller's next launch (``_kernel_update_linearize``)."""
         lam, tol2, n = float(o.damping), float(o.pcg_tolerance) ** 2, int(o.pcg_iterations)
         u = max(1, min(self.pcg_unroll or n, n)) if n else 0
         self._kernel_step_begin(lam, tol2, u)
@@ -684,7 +714,8 @@ class WarpSolver:
             k = min(u, n - done)
             self._kernel_step_iterate(lam, tol2, done + 1, k)
             done += k
-        self._kernel_step_end(n, tol2)
+        if update:
+            self._kernel_step_end(n, tol2)
 
     @ti.kernel
     def _kernel_finish(self):
@@ -743,11 +774,20 @@ class WarpSolver:
 
     # ------------------------------------------------------------------------ host API
 
-    def _linearize(self, o: WarpSolverOptions, it: int, assemble: bool, zero_blocks: bool = False) -> None:
-        self._kernel_linearize(self.frame, int(it), int(bool(assemble)), float(o.lambda_data),
-                               float(o.lambda_reg), float(o.robust_sigma), float(o.max_distance),
-                               float(o.min_normal_dot), float(o.min_confidence), int(bool(o.only_foreground)),
-                               float(o.rotation_damping), int(bool(zero_blocks)))
+    def _linearize_args(self, o: WarpSolverOptions, it: int, assemble: bool, zero_blocks: bool) -> tuple:
+        return (self.frame, int(it), int(bool(assemble)), float(o.lambda_data), float(o.lambda_reg),
+                float(o.robust_sigma), float(o.max_distance), float(o.min_normal_dot), float(o.min_confidence),
+                int(bool(o.only_foreground)), float(o.rotation_damping), int(bool(zero_blocks)))
+
+    def _linearize(self, o: WarpSolverOptions, it: int, assemble: bool, zero_blocks: bool = False,
+                   after_step: bool = False) -> None:
+        """The linearisation at slot ``it``; ``after_step``: the pending step's update first, in
+        the same launch (``_step(update=False)`` before)."""
+        args = self._linearize_args(o, it, assemble, zero_blocks)
+        if after_step:
+            self._kernel_update_linearize(int(o.pcg_iterations), float(o.pcg_tolerance) ** 2, *args)
+        else:
+            self._kernel_linearize(*args)
 
     def linearize(self, options: WarpSolverOptions | None = None) -> None:
         """Assemble JᵀWJ (``matrix``) and −JᵀWr (``rhs``) at the current transforms, without a step.
@@ -779,16 +819,20 @@ class WarpSolver:
         c = self.coupling
         if c is not None:
             c.begin()
+        # Uncoupled, each step's update shares a launch with the next linearisation (coupled,
+        # the coupling's own launches come between them)
+        fold = c is None and self.fold_updates
         for it in range(n_gn):                                # launches only, no host read
             if it == 0:
                 self.matrix.clear(None)                       # a new pattern each frame
-            self._linearize(o, it, True, zero_blocks=it > 0)  # later steps keep the pattern
+            self._linearize(o, it, True, zero_blocks=it > 0,  # later steps keep the pattern
+                            after_step=fold and it > 0)
             if c is not None:
                 c.after_linearize(it)
-            self._step(o)
+            self._step(o, update=not fold)
             if c is not None:
                 c.after_step()
-        self._linearize(o, n_gn, False)                       # the final state's energy
+        self._linearize(o, n_gn, False, after_step=fold and n_gn > 0)   # the final state's energy
         if c is not None:
             c.finish(n_gn)
         self._kernel_finish()

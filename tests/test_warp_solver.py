@@ -519,6 +519,42 @@ def test_rotation_damping_adds_to_rotation_diagonal_only(containers, linearized,
     assert np.abs(b_mu - b0).max() <= TOL_F32 * np.abs(b0).max()
 
 
+def test_folded_updates_match_separate_launches(containers, hinge):
+    """Without a coupling each step's update runs in the next linearisation's launch
+    (``_kernel_update_linearize``): the same transforms, energies and report as the update in a
+    launch of its own (``fold_updates`` off), one launch a step fewer."""
+    from taichi.lang import kernel_impl
+
+    c = containers
+    o = WarpSolverOptions(gn_iterations=3, pcg_iterations=4, lambda_reg=2.3)
+    n = len(hinge["nodes"])
+    out = []
+    call = kernel_impl.Kernel.__call__
+    for fold in (True, False):
+        c.solver.fold_updates = fold
+        load(c.surfels, c.graph, c.frame, hinge, identity_dq(n))
+        names = []
+
+        def counted(kself, *a, **k):
+            names.append(kself.func.__name__)
+            return call(kself, *a, **k)
+
+        kernel_impl.Kernel.__call__ = counted
+        try:
+            iters, energy = c.solver.solve(o)
+        finally:
+            kernel_impl.Kernel.__call__ = call
+            c.solver.fold_updates = True
+        out.append((c.graph.to_numpy()["dq"].astype(np.float64), c.solver.energy_history(), iters, energy, names))
+    (dq_f, e_f, it_f, en_f, names_f), (dq_s, e_s, it_s, en_s, names_s) = out
+    assert it_f == it_s == 3
+    assert np.abs(dq_f - dq_s).max() <= TOL_F32
+    assert np.allclose(e_f, e_s, rtol=1e-3) and abs(en_f - en_s) <= 1e-3 * en_s
+    assert names_f.count("_kernel_update_linearize") == 3 and "_kernel_step_end" not in names_f
+    assert names_s.count("_kernel_step_end") == 3 and "_kernel_update_linearize" not in names_s
+    assert len(names_s) - len(names_f) == 3
+
+
 @pytest.fixture(scope="module")
 def hinge_solve(containers, hinge):
     """Solve the hinge scene from identity with the default iteration counts (6 × 10) and
