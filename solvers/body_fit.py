@@ -607,7 +607,8 @@ class BodyFitter:
             raise ValueError("keypoints: holds NaN or infinite values")
         return kp.astype(np.float32)
 
-    def prepare(self, frame, use_mask=None, keypoints=None, _uploaded: bool = False, _defer: bool = False):
+    def prepare(self, frame, use_mask=None, keypoints=None, _uploaded: bool = False, _defer: bool = False,
+                _stage=None):
         """Person pixels and points of a preprocessed ``frame``; keypoints (25, 3) or None.
 
         ``use_mask``: True uses the frame's mask (its foreground), False segments, None reads
@@ -621,19 +622,26 @@ class BodyFitter:
         if use_mask is None:
             host = getattr(frame, "host_has_mask", None)       # the upload's flag, kept on the host
             use_mask = bool(frame.has_mask[None]) if host is None else bool(host)
-        if use_mask:
-            self._kernel_copy_mask(frame)
-        else:
-            self.segmenter.segment(frame)
-            self._kernel_copy_segmentation()
+        zmax_args = (int(keypoints is not None and o.w_keypoint_depth > 0), max(2, int(round(self.width / 160))),
+                     float(o.keypoint_min_confidence), float(o.keypoint_depth_margin))
         self.has_keypoints = keypoints is not None
-        if not _uploaded:                      # (``track`` uploads them with its start)
-            self.kp_obs.from_numpy(self._keypoint_array(keypoints))
-        self._kernel_keypoint_zmax(frame, int(keypoints is not None and o.w_keypoint_depth > 0),
-                                   max(2, int(round(self.width / 160))), float(o.keypoint_min_confidence),
-                                   float(o.keypoint_depth_margin))
-        # the smallest candidate stride whose points fit P_cap, chosen on the device
-        self._kernel_collect(frame, int(o.data_stride_px))
+        if use_mask and _stage is not None and self.fused:
+            # ``track``'s start (its staged upload, ``_stage`` = (array, λ)) and the steps below in
+            # one launch: the mask, the keypoints' depth bounds, the points at the chosen stride
+            self._kernel_track_begin(*_stage, frame, *zmax_args, int(o.data_stride_px))
+        else:
+            if _stage is not None:
+                self._kernel_stage_in(*_stage)
+            if use_mask:
+                self._kernel_copy_mask(frame)
+            else:
+                self.segmenter.segment(frame)
+                self._kernel_copy_segmentation()
+            if not _uploaded:                  # (``track`` uploads them with its start)
+                self.kp_obs.from_numpy(self._keypoint_array(keypoints))
+            self._kernel_keypoint_zmax(frame, *zmax_args)
+            # the smallest candidate stride whose points fit P_cap, chosen on the device
+            self._kernel_collect(frame, int(o.data_stride_px))
         self._frame = frame
         self._need_eval = True
         if _defer:
@@ -1141,7 +1149,6 @@ class BodyFitter:
             scale += (o.track_hidden_temporal - 1.0) * self.relax_fractions(o.track_hidden_seen_full)
         staged = self._stage_in.put(np.concatenate([x0, self._active_mask(False, not o.track_shape),
                                                     mean.reshape(-1), kp.reshape(-1).astype(np.float64), scale]))
-        self._kernel_stage_in(staged, self.options.lm_lambda)
         self._need_eval = True
         self._w_rot = o.w_track_temporal
         self._rigid = False
@@ -1149,7 +1156,8 @@ class BodyFitter:
         defer = self._fused_ok()                  # the point statistics come with the result
         seen = bool(o.track_relax > 0.0 or o.track_hidden_temporal != 1.0)   # their only users
         try:
-            self.prepare(frame, use_mask=use_mask, keypoints=keypoints, _uploaded=True, _defer=defer)
+            self.prepare(frame, use_mask=use_mask, keypoints=keypoints, _uploaded=True, _defer=defer,
+                         _stage=(staged, self.options.lm_lambda))
             sig = self._sigmas(o.track_sigma_start, o.sigma_end, n)
             for it in range(n):
                 self.iterate(float(sig[it]))
@@ -1198,12 +1206,20 @@ class BodyFitter:
     # =========================================================================== kernels
     @ti.kernel
     def _kernel_copy_mask(self, frame: ti.template()):
+        self._func_copy_mask(frame)
+
+    @ti.func
+    def _func_copy_mask(self, frame: ti.template()):
         for i, j in self.person:
             self.person[i, j] = frame.foreground[i, j]
 
     @ti.kernel
     def _kernel_keypoint_zmax(self, frame: ti.template(), on: ti.i32, rad: ti.i32, min_conf: ti.f32,
                               margin: ti.f32):
+        self._func_keypoint_zmax(frame, on, rad, min_conf, margin)
+
+    @ti.func
+    def _func_keypoint_zmax(self, frame: ti.template(), on, rad, min_conf, margin):
         """``kp_zmax``: per seen keypoint, the median depth of the person pixels with a surface in
         the (2 rad + 1)² window around it (numpy's median: the mean of the two middle values
         for an even count, ranks by (depth, pixel)) plus its ``kp_behind`` plus ``margin``; 0
@@ -1302,6 +1318,22 @@ class BodyFitter:
 
     @ti.kernel
     def _kernel_collect(self, frame: ti.template(), s0: ti.i32):
+        self._func_collect(frame, s0)
+
+    @ti.kernel
+    def _kernel_track_begin(self, stage_in: ti.types.ndarray(dtype=ti.f64, ndim=1), lam: ti.f64,
+                            frame: ti.template(), on: ti.i32, rad: ti.i32, min_conf: ti.f32, margin: ti.f32,
+                            s0: ti.i32):
+        """``track``'s start with a given mask, in one launch: ``_kernel_stage_in``, then
+        ``prepare``'s ``_kernel_copy_mask``, ``_kernel_keypoint_zmax`` and ``_kernel_collect`` (their
+        tasks in the same order as the four launches')."""
+        self._func_stage_in(stage_in, lam)
+        self._func_copy_mask(frame)
+        self._func_keypoint_zmax(frame, on, rad, min_conf, margin)
+        self._func_collect(frame, s0)
+
+    @ti.func
+    def _func_collect(self, frame: ti.template(), s0):
         """The person points at the smallest candidate stride (s0 + ``STRIDE_STEPS``) whose count
         fits P_cap (else the largest), compacted in row order, and their statistics."""
         H, W = self.height, self.width
@@ -1791,6 +1823,11 @@ class BodyFitter:
     def _kernel_stage_in(self, stage_in: ti.types.ndarray(dtype=ti.f64, ndim=1), lam: ti.f64):
         """Unpack ``stage_in`` (x0, active, the temporal rows' target, keypoints: ``track``'s one
         upload, staged by ``fields.staging`` on CUDA) and reset the LM state."""
+        self._func_stage_in(stage_in, lam)
+
+    @ti.func
+    def _func_stage_in(self, stage_in: ti.template(), lam):
+        """``_kernel_stage_in``'s body (top-level loops)."""
         U = ti.static(self.U)
         K = ti.static(self.K)
         for i in range(U):

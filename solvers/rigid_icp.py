@@ -31,8 +31,10 @@ at or below ``PIVOT_REL`` times its diagonal entry, i.e. some motion leaves ever
 unchanged, like a slide along a plane). The transform then stays as it is, and the remaining
 iterations of that solve do no work (the same state would fail again).
 
-Device side. Each iteration is one kernel launch of three top-level tasks, with no host read in
-between iterations (``solve``'s Python loop only launches):
+Device side. Each iteration is three top-level tasks, with no host read in between iterations;
+on CUDA a solve of at most ``MAX_UNROLLED_ITERATIONS`` iterations (SurfelWarp's 3) is one kernel
+launch (the iterations unrolled into its tasks), a longer one (and any on the CPU) a launch per
+iteration:
 
 1. lanes (``lanes`` threads, default 32768): lane k matches surfels k, k + lanes, … (neighbouring
    lanes read neighbouring rows) and sums its terms — the 21 upper entries of Σ w JᵀJ, the 6 of
@@ -96,6 +98,11 @@ STATUS_TOO_FEW = 1       # an iteration found fewer than min_correspondences pai
 STATUS_SINGULAR = 2      # an iteration's 6×6 system was singular: step skipped
 
 ROBUST_KINDS = {"none": 0, "huber": 1, "geman_mcclure": 2}
+
+#: the most iterations ``RigidICP.solve`` runs as one launch (each is a few µs of device tasks,
+#: and a Python-side launch tens of µs on a GPU); more run one launch each (an unrolled copy per
+#: iteration count is compiled).
+MAX_UNROLLED_ITERATIONS = 4
 
 # ``report`` layout: R row-major (9), t (3), residual, correspondences, status, iterations, steps.
 _REPORT_LEN = 17
@@ -365,7 +372,8 @@ def _func_robust_weight(r, scale, robust: ti.template()):
 class RigidICP:
     """Rigid projective point-to-plane ICP on the device (see the module docstring).
 
-    ``solve`` runs ``options.iterations`` Gauss–Newton iterations (one launch each, no host read)
+    ``solve`` runs ``options.iterations`` Gauss–Newton iterations (on CUDA one launch for up to
+    ``MAX_UNROLLED_ITERATIONS``, else one each; no host read)
     and leaves the transform in the 0-D field ``transform``; ``result`` reads it with the
     residual, count and flags in one host read; ``apply`` moves the live surfels by it.
 
@@ -385,6 +393,10 @@ class RigidICP:
             raise ValueError(f"RigidICP: history_capacity must be >= 1, not {history_capacity}")
         self.options = (options or RigidICPOptions()).validate()
         self.lanes = int(lanes)
+        #: solves of up to MAX_UNROLLED_ITERATIONS iterations in one launch (False: one launch an
+        #: iteration, the same tasks). On by default on CUDA (a launch costs tens of µs there);
+        #: off on the CPU (launches are cheap; each iteration count would compile its own copy).
+        self.unroll = _ti_impl.current_cfg().arch == ti.cuda
         self.history_capacity = int(history_capacity)
 
         # ---- state (0-D) ---------------------------------------------------------------------
@@ -433,6 +445,25 @@ class RigidICP:
                         max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
                         robust_scale: ti.f32, min_corr: ti.i32, robust: ti.template()):
         """One Gauss–Newton iteration (module docstring); ``it`` = 0 starts a solve from init."""
+        self._func_iterate(pos, nrm, count_field, count_arg, use_field, frame, it, init_R, init_t, max_dist,
+                           min_dot, c_min, only_fg, robust_scale, min_corr, robust)
+
+    @ti.kernel
+    def _kernel_iterations(self, pos: ti.template(), nrm: ti.template(), count_field: ti.template(),
+                           count_arg: ti.i32, use_field: ti.template(), frame: ti.template(),
+                           it0: ti.i32, init_R: ti.types.matrix(3, 3, ti.f32), init_t: ti.types.vector(3, ti.f32),
+                           max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
+                           robust_scale: ti.f32, min_corr: ti.i32, robust: ti.template(), n: ti.template()):
+        """Iterations it0 … it0 + n − 1 in one launch (``_kernel_iterate``'s tasks, unrolled)."""
+        for k in ti.static(range(n)):
+            self._func_iterate(pos, nrm, count_field, count_arg, use_field, frame, it0 + k, init_R, init_t,
+                               max_dist, min_dot, c_min, only_fg, robust_scale, min_corr, robust)
+
+    @ti.func
+    def _func_iterate(self, pos: ti.template(), nrm: ti.template(), count_field: ti.template(), count_arg,
+                      use_field: ti.template(), frame: ti.template(), it, init_R, init_t, max_dist, min_dot,
+                      c_min, only_fg, robust_scale, min_corr, robust: ti.template()):
+        """``_kernel_iterate``'s body: top-level loops (the caller's tasks) and one serial part."""
         LANES = ti.static(self.lanes)
         # 1. per-lane correspondences and float64 partial sums
         for lane in range(LANES):
@@ -622,7 +653,8 @@ class RigidICP:
         ``surfels.live_pos_conf, surfels.live_normal_radius, surfels.count``). ``frame``: the
         preprocessed current frame. ``initial``: the starting transform, (4, 4) array-like, or
         None for the identity. ``options``: this call's options (default: the solver's).
-        One launch per iteration, no host read; ``result()`` reads the outcome.
+        One launch (up to MAX_UNROLLED_ITERATIONS iterations) or one per iteration, no host
+        read; ``result()`` reads the outcome.
         """
         o = (options or self.options).validate()
         self._check_fields(surfel_pos, surfel_normal)
@@ -631,11 +663,14 @@ class RigidICP:
         R0, t0 = self._split_transform(np.eye(4) if initial is None else initial, "solve")
         cf, carg, use_field = self._count_source(count)
         robust = ROBUST_KINDS[o.robust]
-        for it in range(int(o.iterations)):                  # launches only, no host read
-            self._kernel_iterate(surfel_pos, surfel_normal, cf, carg, use_field, frame, it, R0, t0,
-                                 float(o.max_distance), float(o.min_normal_dot), float(o.min_confidence),
-                                 int(bool(o.only_foreground)), float(o.robust_scale),
-                                 int(o.min_correspondences), robust)
+        args = (float(o.max_distance), float(o.min_normal_dot), float(o.min_confidence), int(bool(o.only_foreground)),
+                float(o.robust_scale), int(o.min_correspondences), robust)
+        n = int(o.iterations)
+        if 0 < n <= MAX_UNROLLED_ITERATIONS and self.unroll:
+            self._kernel_iterations(surfel_pos, surfel_normal, cf, carg, use_field, frame, 0, R0, t0, *args, n)
+            return self.transform
+        for it in range(n):                                  # launches only, no host read
+            self._kernel_iterate(surfel_pos, surfel_normal, cf, carg, use_field, frame, it, R0, t0, *args)
         return self.transform
 
     def result(self) -> RigidICPResult:

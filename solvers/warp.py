@@ -153,6 +153,16 @@ def _kernel_warp_counted(ref_position: ti.template(), ref_normal: ti.template(),
                          live_normal: ti.template(), surfel_count: ti.template(), node_position: ti.template(),
                          node_live_position: ti.template(), node_count: ti.template()):
     """Surfels [0, surfel_count) and nodes [0, node_count) warped, the counts read on the device."""
+    ti_warp_counted(ref_position, ref_normal, node_index, node_weight, node_dq, live_position, live_normal,
+                    surfel_count, node_position, node_live_position, node_count)
+
+
+@ti.func
+def ti_warp_counted(ref_position: ti.template(), ref_normal: ti.template(), node_index: ti.template(),
+                    node_weight: ti.template(), node_dq: ti.template(), live_position: ti.template(),
+                    live_normal: ti.template(), surfel_count: ti.template(), node_position: ti.template(),
+                    node_live_position: ti.template(), node_count: ti.template()):
+    """``warp_counted`` for a caller's kernel, called at its top level (two top-level loops)."""
     for i in range(ref_position.shape[0]):
         if i < surfel_count[None]:
             q = _func_blend(node_dq, node_index[i], node_weight[i])

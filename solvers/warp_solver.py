@@ -68,10 +68,10 @@ linearisation (1: block zeroing, correspondences, both terms' energies, rhs and 
 top-level loops of one kernel), PCG's set-up with its first iterations (1; the two-task
 iteration, ``PCGSolver._func_iteration_cg2``), the remaining iterations in launches of
 ``pcg_unroll`` (constructor; on CUDA all of them go into the first launch) and the copy of the
-solution with the twist update (1, or, without a coupled solver, none: the update's tasks then
-open the next linearisation's launch, ``_kernel_update_linearize``): two launches a step on
+solution with the twist update (1, or on CUDA without a coupled solver none: the update's tasks
+then open the next linearisation's launch, ``_kernel_update_linearize``): two launches a step on
 CUDA, where each Python-side launch costs tens of microseconds and a top-level loop inside one
-a few; 11 on the CPU with the default 10 PCG iterations (unrolled copies cost compilation time
+a few; 12 on the CPU with the default 10 PCG iterations (unrolled copies cost compilation time
 there and buy nothing). After the loop: one more linearisation for the final energy (no
 assembly; with the last update folded in) and one kernel that re-warps the live surfels and
 nodes with the final transforms.
@@ -369,9 +369,12 @@ class WarpSolver:
         #: PCG iterations per launch (0: all of a step's).
         self.pcg_unroll = int(pcg_unroll)
         #: without a coupling, each step's update runs in the next linearisation's launch
-        #: (``_kernel_update_linearize``: one launch a step fewer); False keeps them apart (the
-        #: baseline; a benchmark may turn it off by ``TIFUSION_FOLD_UPDATES=0``).
-        self.fold_updates = os.environ.get("TIFUSION_FOLD_UPDATES", "1") != "0"
+        #: (``_kernel_update_linearize``: one launch a step fewer). On by default on CUDA, where a
+        #: launch costs tens of µs; off on the CPU, where launches are cheap and the fused kernel
+        #: would compile the linearisation a second time. ``TIFUSION_FOLD_UPDATES`` = 0 / 1
+        #: overrides it (a benchmark's baseline).
+        env = os.environ.get("TIFUSION_FOLD_UPDATES")
+        self.fold_updates = (env != "0") if env else _ti_impl.current_cfg().arch == ti.cuda
         self.last_result: WarpSolverResult | None = None
         n_cap = graph.capacity
         s_cap = surfels.capacity

@@ -656,6 +656,50 @@ def test_track_on_the_gpu_path(waving, fitter, model):
                                rtol=0, atol=TOL_F32)
 
 
+def test_track_start_in_one_launch_matches_four(waving, fitter):
+    """With a mask, ``track``'s start (the staged upload, the person mask, the keypoints' depth
+    bounds and the points at the chosen stride) is one launch (``_kernel_track_begin``): the
+    same points, statistics, depth bounds and result as the four launches (``fused`` off)."""
+    from taichi.lang import kernel_impl
+
+    seq, gt = waving
+    x = _x_of(fitter, gt, 0)
+    f1 = _frame(seq, seq[1], with_mask=True)
+    call = kernel_impl.Kernel.__call__
+    out = []
+    was = fitter.fused
+    try:
+        for fused in (True, False):
+            fitter.fused = fused
+            names = []
+
+            def counted(kself, *a, **k):
+                names.append(kself.func.__name__)
+                return call(kself, *a, **k)
+
+            kernel_impl.Kernel.__call__ = counted
+            try:
+                res = fitter.track(f1, x, keypoints=seq[1].keypoints)
+            finally:
+                kernel_impl.Kernel.__call__ = call
+            n = res.points
+            out.append((res, fitter.points.to_numpy()[:n], fitter.stats.to_numpy(), fitter.kp_zmax.to_numpy(),
+                        fitter.person.to_numpy(), names))
+    finally:
+        fitter.fused = was
+    (a, pa, sa, za, ma, na), (b, pb, sb, zb, mb, nb) = out
+    assert a.points == b.points > 200
+    np.testing.assert_array_equal(pa, pb)
+    np.testing.assert_array_equal(ma, mb)
+    np.testing.assert_array_equal(za, zb)
+    assert (za > 0).sum() >= 5                             # the keypoints' bounds are exercised
+    np.testing.assert_allclose(sa, sb, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(np.r_[a.pose, a.trans], np.r_[b.pose, b.trans], rtol=0, atol=1e-5)
+    begin = ("_kernel_stage_in", "_kernel_copy_mask", "_kernel_keypoint_zmax", "_kernel_collect")
+    assert na.count("_kernel_track_begin") == 1 and not any(k in na for k in begin)
+    assert nb.count("_kernel_track_begin") == 0 and all(nb.count(k) == 1 for k in begin)
+
+
 def test_track_checks_its_start(waving, fitter):
     seq, gt = waving
     f = _frame(seq, seq[1], with_mask=True)

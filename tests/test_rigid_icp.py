@@ -412,6 +412,51 @@ def test_recovers_known_motion_with_exact_maps(icp, fields, frame, surfels, moti
     assert pose_error(one.transform, T_true)[1] > 2 * TOL_ANALYTIC_MM
 
 
+@pytest.mark.parametrize("iterations", [3, 5])
+def test_one_launch_solve_matches_a_launch_per_iteration(icp, fields, frame, surfels, iterations):
+    """With ``unroll`` (the CUDA default) up to MAX_UNROLLED_ITERATIONS iterations run as one
+    launch (``_kernel_iterations``), more one launch each; with it off, a launch each: the same transform, history and
+    flags either way (here also a solve that stops early: too few pairs after the first step)."""
+    from taichi.lang import kernel_impl
+
+    from tifusion.solvers.rigid_icp import MAX_UNROLLED_ITERATIONS
+
+    P, N, conf = surfels
+    frame.from_numpy(analytic_maps(rigid(*MOTIONS["3deg_2cm"])))
+    call = kernel_impl.Kernel.__call__
+    was = icp.unroll                                            # (the CUDA default; off on the CPU)
+    for rows in (len(P), 60):
+        n = load(fields, P[:rows], N[:rows], conf[:rows])
+        out = []
+        for unroll in (True, False):
+            icp.unroll = unroll
+            names = []
+
+            def counted(kself, *a, **k):
+                names.append(kself.func.__name__)
+                return call(kself, *a, **k)
+
+            kernel_impl.Kernel.__call__ = counted
+            try:
+                res = solve(icp, fields, n, frame, iterations=iterations)
+            finally:
+                kernel_impl.Kernel.__call__ = call
+                icp.unroll = was
+            out.append((res, icp.history(), names))
+        (a, ha, na), (b, hb, nb) = out
+        np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-7)
+        assert (a.iterations, a.steps, a.correspondences, a.too_few) == (b.iterations, b.steps, b.correspondences,
+                                                                          b.too_few)
+        np.testing.assert_allclose(ha[0], hb[0], rtol=1e-6, atol=0)
+        np.testing.assert_array_equal(ha[1], hb[1])
+        assert nb.count("_kernel_iterate") == iterations and "_kernel_iterations" not in nb
+        if iterations <= MAX_UNROLLED_ITERATIONS:
+            assert na.count("_kernel_iterations") == 1 and "_kernel_iterate" not in na
+        else:
+            assert na == nb
+    assert b.too_few and a.iterations == 1                       # the 60-row solve stopped early
+
+
 def test_identity_motion_gives_identity(frame, surfels):
     """Identity motion: exact identity when the surfels are the frame's own pixels (every residual
     0), near identity for sub-pixel surfels. Runs the 3-float fields and a 0-D count field."""

@@ -520,8 +520,8 @@ def test_rotation_damping_adds_to_rotation_diagonal_only(containers, linearized,
 
 
 def test_folded_updates_match_separate_launches(containers, hinge):
-    """Without a coupling each step's update runs in the next linearisation's launch
-    (``_kernel_update_linearize``): the same transforms, energies and report as the update in a
+    """Without a coupling (and by default on CUDA) each step's update runs in the next
+    linearisation's launch (``_kernel_update_linearize``): the same transforms, energies and report as the update in a
     launch of its own (``fold_updates`` off), one launch a step fewer."""
     from taichi.lang import kernel_impl
 
@@ -530,6 +530,7 @@ def test_folded_updates_match_separate_launches(containers, hinge):
     n = len(hinge["nodes"])
     out = []
     call = kernel_impl.Kernel.__call__
+    was = c.solver.fold_updates                                  # (the CUDA default; off on the CPU)
     for fold in (True, False):
         c.solver.fold_updates = fold
         load(c.surfels, c.graph, c.frame, hinge, identity_dq(n))
@@ -544,7 +545,7 @@ def test_folded_updates_match_separate_launches(containers, hinge):
             iters, energy = c.solver.solve(o)
         finally:
             kernel_impl.Kernel.__call__ = call
-            c.solver.fold_updates = True
+            c.solver.fold_updates = was
         out.append((c.graph.to_numpy()["dq"].astype(np.float64), c.solver.energy_history(), iters, energy, names))
     (dq_f, e_f, it_f, en_f, names_f), (dq_s, e_s, it_s, en_s, names_s) = out
     assert it_f == it_s == 3

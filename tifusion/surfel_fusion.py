@@ -36,6 +36,7 @@ import taichi as ti
 
 from .config import Config
 from .solvers.dualquat import ti_dq_blend4, ti_dq_from_rt, ti_dq_identity, ti_dq_mul, ti_dq_normalize
+from .solvers.warp import ti_warp_counted
 
 log = logging.getLogger("tifusion.fusion")
 
@@ -208,7 +209,8 @@ class _Counts:
 
 @ti.data_oriented
 class _RigidFold:
-    """Left-multiplies every node transform by the rigid ICP transform (one launch)."""
+    """Left-multiplies every node transform by the rigid ICP transform (one launch; with the
+    re-warp of the live surfels and nodes, ``fold_and_warp``, still one)."""
 
     @ti.kernel
     def fold(self, graph: ti.template(), transform: ti.template()):
@@ -218,6 +220,20 @@ class _RigidFold:
         q = ti_dq_from_rt(R, t)
         for k in range(graph.count[None]):
             graph.dq[k] = ti_dq_normalize(ti_dq_mul(q, graph.dq[k]))
+
+    @ti.kernel
+    def fold_and_warp(self, graph: ti.template(), transform: ti.template(), surfels: ti.template()):
+        """``fold``, then every live surfel and node warped from the new transforms (the engine's
+        ``_rewarp``), in one launch."""
+        T = transform[None]
+        R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]], [T[2, 0], T[2, 1], T[2, 2]]])
+        t = ti.Vector([T[0, 3], T[1, 3], T[2, 3]])
+        q = ti_dq_from_rt(R, t)
+        for k in range(graph.count[None]):
+            graph.dq[k] = ti_dq_normalize(ti_dq_mul(q, graph.dq[k]))
+        s = surfels
+        ti_warp_counted(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, graph.dq,
+                        s.live_pos_conf, s.live_normal_radius, s.count, graph.ref_pos, graph.live_pos, graph.count)
 
 
 class SurfelFusion:
@@ -353,8 +369,7 @@ class SurfelFusion:
             t1 = time.perf_counter()
             s = self.surfels
             self.icp.solve(s.live_pos_conf, s.live_normal_radius, s.count, self.frame)
-            self._fold.fold(self.graph, self.icp.transform)
-            self._rewarp()
+            self._fold.fold_and_warp(self.graph, self.icp.transform, self.surfels)
             sync()
             tm["rigid_icp"] = time.perf_counter() - t1
             if self.solver is not None:
