@@ -6,6 +6,7 @@ fixtures, never at import, so each module's ``ti.reset()`` leaves nothing dangli
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pathlib
 
@@ -31,6 +32,26 @@ SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
 # the modules that build an engine per test (each takes one voxel grid and one or more point grids).
 SPARSE_POOL_HASH = 24
 SPARSE_POOL_VOXEL = 12
+
+
+@contextlib.contextmanager
+def launched_kernels():
+    """The names of the Taichi kernels launched inside the ``with`` block, in order (a list that
+    fills as they run): what a test of a launch count reads."""
+    from taichi.lang import kernel_impl
+
+    call = kernel_impl.Kernel.__call__
+    names = []
+
+    def counted(kself, *a, **k):
+        names.append(kself.func.__name__)
+        return call(kself, *a, **k)
+
+    kernel_impl.Kernel.__call__ = counted
+    try:
+        yield names
+    finally:
+        kernel_impl.Kernel.__call__ = call
 
 
 def pytest_addoption(parser):

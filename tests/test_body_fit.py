@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from body_reference import np_lbs
-from conftest import TOL_F32
+from conftest import TOL_F32, launched_kernels
 from tifusion import SMPLModel
 from tifusion.fields.frame import Frame
 from tifusion.io import open_sequence
@@ -660,28 +660,16 @@ def test_track_start_in_one_launch_matches_four(waving, fitter):
     """With a mask, ``track``'s start (the staged upload, the person mask, the keypoints' depth
     bounds and the points at the chosen stride) is one launch (``_kernel_track_begin``): the
     same points, statistics, depth bounds and result as the four launches (``fused`` off)."""
-    from taichi.lang import kernel_impl
-
     seq, gt = waving
     x = _x_of(fitter, gt, 0)
     f1 = _frame(seq, seq[1], with_mask=True)
-    call = kernel_impl.Kernel.__call__
     out = []
     was = fitter.fused
     try:
         for fused in (True, False):
             fitter.fused = fused
-            names = []
-
-            def counted(kself, *a, **k):
-                names.append(kself.func.__name__)
-                return call(kself, *a, **k)
-
-            kernel_impl.Kernel.__call__ = counted
-            try:
+            with launched_kernels() as names:
                 res = fitter.track(f1, x, keypoints=seq[1].keypoints)
-            finally:
-                kernel_impl.Kernel.__call__ = call
             n = res.points
             out.append((res, fitter.points.to_numpy()[:n], fitter.stats.to_numpy(), fitter.kp_zmax.to_numpy(),
                         fitter.person.to_numpy(), names))

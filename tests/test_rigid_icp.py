@@ -21,7 +21,7 @@ import taichi as ti
 from scipy.spatial.transform import Rotation
 
 from projective_reference import np_projective_match
-from conftest import TOL_F32, TOL_F64
+from conftest import TOL_F32, TOL_F64, launched_kernels
 from tifusion.fields.frame import PIXEL_SURFEL, PIXEL_VERTEX, Frame
 from tifusion.solvers import rigid_icp as ri
 from tifusion.solvers.preprocess import PreprocessOptions, preprocess
@@ -417,30 +417,20 @@ def test_one_launch_solve_matches_a_launch_per_iteration(icp, fields, frame, sur
     """With ``unroll`` (the CUDA default) up to MAX_UNROLLED_ITERATIONS iterations run as one
     launch (``_kernel_iterations``), more one launch each; with it off, a launch each: the same transform, history and
     flags either way (here also a solve that stops early: too few pairs after the first step)."""
-    from taichi.lang import kernel_impl
-
     from tifusion.solvers.rigid_icp import MAX_UNROLLED_ITERATIONS
 
     P, N, conf = surfels
     frame.from_numpy(analytic_maps(rigid(*MOTIONS["3deg_2cm"])))
-    call = kernel_impl.Kernel.__call__
     was = icp.unroll                                            # (the CUDA default; off on the CPU)
     for rows in (len(P), 60):
         n = load(fields, P[:rows], N[:rows], conf[:rows])
         out = []
         for unroll in (True, False):
             icp.unroll = unroll
-            names = []
-
-            def counted(kself, *a, **k):
-                names.append(kself.func.__name__)
-                return call(kself, *a, **k)
-
-            kernel_impl.Kernel.__call__ = counted
             try:
-                res = solve(icp, fields, n, frame, iterations=iterations)
+                with launched_kernels() as names:
+                    res = solve(icp, fields, n, frame, iterations=iterations)
             finally:
-                kernel_impl.Kernel.__call__ = call
                 icp.unroll = was
             out.append((res, icp.history(), names))
         (a, ha, na), (b, hb, nb) = out

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 import taichi as ti
 
-from conftest import TOL_F32
+from conftest import TOL_F32, launched_kernels
 from projective_reference import np_projective_match
 from tifusion.fields.frame import PIXEL_SURFEL, Frame
 from tifusion.fields.graph import NODE_NEIGHBOURS, DeformationGraph
@@ -523,28 +523,18 @@ def test_folded_updates_match_separate_launches(containers, hinge):
     """Without a coupling (and by default on CUDA) each step's update runs in the next
     linearisation's launch (``_kernel_update_linearize``): the same transforms, energies and report as the update in a
     launch of its own (``fold_updates`` off), one launch a step fewer."""
-    from taichi.lang import kernel_impl
-
     c = containers
     o = WarpSolverOptions(gn_iterations=3, pcg_iterations=4, lambda_reg=2.3)
     n = len(hinge["nodes"])
     out = []
-    call = kernel_impl.Kernel.__call__
     was = c.solver.fold_updates                                  # (the CUDA default; off on the CPU)
     for fold in (True, False):
         c.solver.fold_updates = fold
         load(c.surfels, c.graph, c.frame, hinge, identity_dq(n))
-        names = []
-
-        def counted(kself, *a, **k):
-            names.append(kself.func.__name__)
-            return call(kself, *a, **k)
-
-        kernel_impl.Kernel.__call__ = counted
         try:
-            iters, energy = c.solver.solve(o)
+            with launched_kernels() as names:
+                iters, energy = c.solver.solve(o)
         finally:
-            kernel_impl.Kernel.__call__ = call
             c.solver.fold_updates = was
         out.append((c.graph.to_numpy()["dq"].astype(np.float64), c.solver.energy_history(), iters, energy, names))
     (dq_f, e_f, it_f, en_f, names_f), (dq_s, e_s, it_s, en_s, names_s) = out

@@ -209,22 +209,13 @@ class _Counts:
 
 @ti.data_oriented
 class _RigidFold:
-    """Left-multiplies every node transform by the rigid ICP transform (one launch; with the
-    re-warp of the live surfels and nodes, ``fold_and_warp``, still one)."""
-
-    @ti.kernel
-    def fold(self, graph: ti.template(), transform: ti.template()):
-        T = transform[None]
-        R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]], [T[2, 0], T[2, 1], T[2, 2]]])
-        t = ti.Vector([T[0, 3], T[1, 3], T[2, 3]])
-        q = ti_dq_from_rt(R, t)
-        for k in range(graph.count[None]):
-            graph.dq[k] = ti_dq_normalize(ti_dq_mul(q, graph.dq[k]))
+    """Left-multiplies every node transform by the rigid ICP transform, then re-warps the live
+    surfels and nodes (one launch)."""
 
     @ti.kernel
     def fold_and_warp(self, graph: ti.template(), transform: ti.template(), surfels: ti.template()):
-        """``fold``, then every live surfel and node warped from the new transforms (the engine's
-        ``_rewarp``), in one launch."""
+        """Every node transform q̂_k ← normalise(q_T q̂_k), then every live surfel and node warped
+        from the new transforms (the engine's ``_rewarp``), in one launch."""
         T = transform[None]
         R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]], [T[2, 0], T[2, 1], T[2, 2]]])
         t = ti.Vector([T[0, 3], T[1, 3], T[2, 3]])
