@@ -72,6 +72,9 @@ _VOXEL_SLACK_REL = 4e-7
 # The identity transform as Python floats (a compile-time constant of the kernels).
 _DQ_IDENTITY = [float(x) for x in DQ_IDENTITY]
 
+# Accepted-candidate list of the one-thread decision (GraphBuildOptions.serial_decide_max).
+SERIAL_DECIDE_CAPACITY = 512
+
 # Counters of the last sampling call (``GraphBuilder.stats``).
 STAT_NAMES = ("sources", "out_of_domain", "candidates", "rejected_by_existing", "cells_dropped",
               "accepted", "appended")
@@ -104,6 +107,13 @@ class GraphBuildOptions:
     """Cell edge of the node index grid, in units of r_node; None lets PointHashGrid pick it
     from the nodes' extent."""
 
+    serial_decide_max: int = 256
+    """A sampling call with at most this many candidates (at most ``SERIAL_DECIDE_CAPACITY``)
+    decides them in one thread against the list of those already accepted, in the same
+    (colour, cell, sub-voxel) order and with the same distance test as the 8 colour passes,
+    so with the same result: a growth step's few dozen candidates take tens of microseconds
+    there instead of eight passes of 125-voxel searches. 0: always the colour passes."""
+
     def validate(self) -> "GraphBuildOptions":
         """Raise ValueError on an out-of-range option; return self."""
         for name in ("voxel_factor", "spacing_factor", "coverage_factor", "max_edge_length"):
@@ -115,6 +125,10 @@ class GraphBuildOptions:
                              f"2 · voxel_factor ({2.0 * self.voxel_factor})")
         if self.source_on_body not in (-1, 0, 1):
             raise ValueError(f"GraphBuildOptions.source_on_body must be -1, 0 or 1, not {self.source_on_body}")
+        m = self.serial_decide_max
+        if not (isinstance(m, int) and 0 <= m <= SERIAL_DECIDE_CAPACITY):
+            raise ValueError(f"GraphBuildOptions.serial_decide_max must be an integer in "
+                             f"[0, {SERIAL_DECIDE_CAPACITY}], not {m!r}")
         c = self.index_cell_factor
         if c is not None and not (c > 0.0 and math.isfinite(c)):
             raise ValueError(f"GraphBuildOptions.index_cell_factor must be > 0 or None, not {c}")
@@ -334,6 +348,8 @@ class GraphBuilder:
         #: () ivec8 i32: (first new node, node count after, index stale, nodes refused by the
         #: capacity, cells dropped, sources out of the voxel domain, graph.dropped, 0): one host read a call.
         self._result = ti.Vector.field(8, ti.i32, shape=())
+        #: (SERIAL_DECIDE_CAPACITY,) vec3 f32, metres: the accepted candidates of a one-thread decision.
+        self._accepted_pos = ti.Vector.field(3, ti.f32, shape=SERIAL_DECIDE_CAPACITY)
         self._identity = IdentityNodeInit()
 
     # ------------------------------------------------------------------ host API
@@ -366,7 +382,8 @@ class GraphBuilder:
         start, count = self._surfel_range(start, count)
         opt = self.options.validate()
         self._kernel_sample(start, count, float(opt.voxel_factor), float(opt.spacing_factor),
-                            float(opt.coverage_factor), int(opt.source_on_body), node_init or self._identity)
+                            float(opt.coverage_factor), int(opt.source_on_body), int(opt.serial_decide_max),
+                            node_init or self._identity)
         first, after, stale, refused, cells_dropped, outside, dropped_total, _ = (
             int(x) for x in self._result.to_numpy())
         #: (node count, graph.dropped) after the last sampling call (from its one read).
@@ -431,7 +448,8 @@ class GraphBuilder:
 
     @ti.kernel
     def _kernel_sample(self, start: ti.i32, count: ti.i32, voxel_factor: ti.f32, spacing_factor: ti.f32,
-                       coverage_factor: ti.f32, source_on_body: ti.i32, node_init: ti.template()):
+                       coverage_factor: ti.f32, source_on_body: ti.i32, serial_max: ti.i32,
+                       node_init: ti.template()):
         """Node sampling among surfel rows start..start+count-1 (see the module docstring)."""
         s = self.surfels
         g = self.graph
@@ -540,10 +558,34 @@ class GraphBuilder:
                         else:
                             ti.atomic_add(self._stats[_ST_CELLS_DROPPED], 1)
 
-        # 7. The spacing rule, one colour of cells after another (see the module docstring).
+        # 7. The spacing rule, one colour of cells after another (see the module docstring); a
+        #    few candidates (serial_max) in one thread against the accepted list, same order.
+        n_cand = self._stats[_ST_CANDIDATES]
+        if n_cand <= serial_max:
+            n_acc = 0
+            s2 = self._spacing[None] * self._spacing[None]
+            for colour in range(8):
+                for t in range(ti.min(g.n_cells[None], CELLS)):
+                    cell = g.cell_list[t]
+                    if (cell[0] & 1) + 2 * (cell[1] & 1) + 4 * (cell[2] & 1) == colour:
+                        for sub in range(8):
+                            u = 2 * cell + _func_sub_offset(sub)
+                            if g.voxel_key[u] != 0 and g.voxel_state[u] == VOXEL_UNDECIDED:
+                                p = g.voxel_pos[u]
+                                conflict = 0
+                                for a in range(n_acc):
+                                    d = self._accepted_pos[a] - p
+                                    if d.dot(d) < s2:
+                                        conflict = 1
+                                if conflict == 1:
+                                    g.voxel_state[u] = VOXEL_REJECTED
+                                else:
+                                    g.voxel_state[u] = VOXEL_ACCEPTED
+                                    self._accepted_pos[n_acc] = p
+                                    n_acc += 1
         for colour in ti.static(range(8)):
             for t in range(CELLS):
-                if t < g.n_cells[None]:
+                if t < g.n_cells[None] and self._stats[_ST_CANDIDATES] > serial_max:
                     cell = g.cell_list[t]
                     if (cell[0] & 1) + 2 * (cell[1] & 1) + 4 * (cell[2] & 1) == colour:
                         self._func_decide_cell(cell)

@@ -16,7 +16,7 @@ from conftest import TOL_F32
 from tifusion.fields.graph import DQ_IDENTITY, NODE_NEIGHBOURS, DeformationGraph
 from tifusion.fields.surfels import (PER_SURFEL, CapacityError, Surfels, np_pack_rgb8, np_unpack_rgb8,
                                      ti_pack_rgb8, ti_unpack_rgb8)
-from tifusion.solvers.graph_build import GraphBuilder, GraphBuildOptions
+from tifusion.solvers.graph_build import SERIAL_DECIDE_CAPACITY, GraphBuilder, GraphBuildOptions
 
 R_NODE = 0.025
 SMALL_CAP = 1000
@@ -447,6 +447,41 @@ def test_sampling_equals_sequential_greedy(rig, rng_seed):
     assert n1 == len(ref1)
     np.testing.assert_array_equal(sorted_rows(g1["ref_pos"]), sorted_rows(points[ref1]))
     assert g1["on_body"].all()
+
+
+@pytest.mark.parametrize("serial_max", [0, SERIAL_DECIDE_CAPACITY])
+def test_few_candidates_one_thread_equals_colour_passes(rig, rng_seed, serial_max):
+    """A call with few candidates (the growth steps' case) decides them in one thread
+    (serial_decide_max) or by the 8 colour passes (0): both give the sequential greedy's nodes,
+    first frame and growth next to existing nodes alike."""
+    rng = np.random.default_rng(rng_seed + 19)
+    s, b, graph = rig["surfels"], rig["builder"], rig["graph"]
+    opt = b.options
+    vs = float(np.float32(opt.voxel_factor) * np.float32(R_NODE))
+    i, j = np.meshgrid(np.arange(16), np.arange(14), indexing="ij")
+    k = np.round(2 * np.sin(i / 4.0) * np.cos(j / 5.0))
+    vox = np.stack([i.ravel() - 8, j.ravel() - 5, k.ravel() + 80], axis=1)
+    vox = np.repeat(vox, rng.integers(1, 4, len(vox)), axis=0)
+    points = ((vox + 0.5 + rng.uniform(-0.4, 0.4, vox.shape)) * vs).astype(np.float32)
+    saved = opt.serial_decide_max
+    opt.serial_decide_max = serial_max
+    try:
+        g, n = load_and_initialise(rig, points)
+        stats = b.stats()
+        assert 0 < stats["candidates"] <= SERIAL_DECIDE_CAPACITY
+        ref = np_sample_nodes(points, R_NODE, opt)
+        assert n == len(ref)
+        np.testing.assert_array_equal(sorted_rows(g["ref_pos"]), sorted_rows(points[ref]))
+        # Growth: a second patch beside the first, part of it covered by the first's nodes.
+        more = points + np.float32(9 * vs) * np.array([1, 0, 0], np.float32)
+        start, cnt = s.append_numpy(surfel_rows(more))
+        first, n_new = b.grow(start, cnt)
+        assert first == n and n_new > 0 and 0 < b.stats()["rejected_by_existing"] + b.stats()["candidates"]
+        ref_new = np_sample_nodes(more, R_NODE, opt, existing=g["ref_pos"].astype(np.float64))
+        got = graph.to_numpy()["ref_pos"][n:]
+        np.testing.assert_array_equal(sorted_rows(got), sorted_rows(more[ref_new]))
+    finally:
+        opt.serial_decide_max = saved
 
 
 def test_graph_growth_only_where_uncovered(rig, rng_seed):
