@@ -32,8 +32,12 @@ them when the graph is empty: the first frame; only the uncovered ones afterward
 3. New nodes get the transform of the ``node_init`` hook (identity by default; SurfelWarp blends
    the warp of the existing nodes at the new node's position: pass an object with a ``@ti.func
    node_dq(self, position)`` returning the (real wxyz, dual wxyz) vec8; it runs inside the
-   sampling kernel while the node index still holds the nodes from before the call). Their live
-   position is their reference position, their on-body flag the source surfel's.
+   sampling kernel while the node index still holds the nodes from before the call; a hook
+   with ``deferred = True`` instead has ``@ti.func init_range(self, result)`` called once at
+   the kernel's top level after the append, to set nodes ``result[None][0]..graph.count-1`` in
+   loops of its own,
+   as ``surfel_fusion.BlendedNodeInit`` does). Their live position is their reference position,
+   their on-body flag the source surfel's.
 
 After nodes are added the node index (a ``PointHashGrid`` over the node positions, owned by a
 ``BodyKNN``) is rebuilt and every node's edges recomputed (``update_edges``): its 8 nearest other
@@ -604,9 +608,15 @@ class GraphBuilder:
                             p = g.voxel_pos[u]
                             g.ref_pos[k] = p
                             g.live_pos[k] = p
-                            g.dq[k] = node_init.node_dq(p)
+                            if ti.static(getattr(node_init, "deferred", False)):
+                                g.dq[k] = ti.Vector(_DQ_IDENTITY, dt=ti.f32)
+                            else:
+                                g.dq[k] = node_init.node_dq(p)
                             g.neighbours[k] = ti.Vector([-1] * NODE_NEIGHBOURS, dt=ti.i32)
                             g.on_body[k] = s.on_body[g.voxel_src[u]]
+        # 9. A deferred hook initialises the new nodes' transforms in its own parallel loops.
+        if ti.static(getattr(node_init, "deferred", False)):
+            node_init.init_range(self._result)
         self._result[None][1] = g.count[None]
         self._result[None][3] = self._stats[_ST_ACCEPTED] - self._stats[_ST_APPENDED]
         self._result[None][4] = self._stats[_ST_CELLS_DROPPED]
