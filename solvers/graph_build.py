@@ -41,7 +41,8 @@ them when the graph is empty: the first frame; only the uncovered ones afterward
 
 After nodes are added the node index (a ``PointHashGrid`` over the node positions, owned by a
 ``BodyKNN``) is rebuilt and every node's edges recomputed (``update_edges``): its 8 nearest other
-nodes closer than ``max_edge_length`` (20 cm), exact, by a ring search on that grid. Surfel →
+nodes closer than ``max_edge_length`` (20 cm), exact, ties to the smaller index, by a scan of
+every node split over ``EDGE_LANES`` threads a node (a few thousand nodes at most). Surfel →
 node neighbours (``update_surfel_nodes``) are the exact 4 nearest nodes of a surfel row range
 from ``BodyKNN.query_range`` on the same grid, reweighted w_k = exp(−d_k²/(2 r_node²)),
 normalised.
@@ -75,6 +76,9 @@ _VOXEL_SLACK_REL = 4e-7
 
 # The identity transform as Python floats (a compile-time constant of the kernels).
 _DQ_IDENTITY = [float(x) for x in DQ_IDENTITY]
+
+# Threads a node of the edge scan (GraphBuilder.update_edges).
+EDGE_LANES = 8
 
 # Accepted-candidate list of the one-thread decision (GraphBuildOptions.serial_decide_max).
 SERIAL_DECIDE_CAPACITY = 512
@@ -244,11 +248,18 @@ def _func_outside_bound(grid: ti.template(), q, cc, r):
 
 
 @ti.func
-def _func_nearest_others(grid: ti.template(), q, self_index, max_d2):
-    """The NODE_NEIGHBOURS nearest grid points to q other than ``self_index``, closer than
-    sqrt(max_d2) metres: indices (ivec8, nearest first, ties by smaller index, -1 padding)."""
-    best_i, _ = ti_grid_nearest_k(grid, q, self_index, max_d2, NODE_NEIGHBOURS)
-    return best_i
+def _func_insert_k(best_d2, best_i, d2, j):
+    """Insert (d2, j) into a K-list sorted by (squared distance, index) if it beats the last."""
+    K = ti.static(best_d2.n)
+    if d2 < best_d2[K - 1] or (d2 == best_d2[K - 1] and j < best_i[K - 1]):
+        best_d2[K - 1] = d2
+        best_i[K - 1] = j
+        for w in ti.static(range(K - 1, 0, -1)):
+            if best_d2[w] < best_d2[w - 1] or (best_d2[w] == best_d2[w - 1] and best_i[w] < best_i[w - 1]):
+                td, tj = best_d2[w], best_i[w]
+                best_d2[w], best_i[w] = best_d2[w - 1], best_i[w - 1]
+                best_d2[w - 1], best_i[w - 1] = td, tj
+    return best_d2, best_i
 
 
 @ti.func
@@ -354,6 +365,9 @@ class GraphBuilder:
         self._result = ti.Vector.field(8, ti.i32, shape=())
         #: (SERIAL_DECIDE_CAPACITY,) vec3 f32, metres: the accepted candidates of a one-thread decision.
         self._accepted_pos = ti.Vector.field(3, ti.f32, shape=SERIAL_DECIDE_CAPACITY)
+        #: (node cap · EDGE_LANES,) vec8 f32 m² / ivec8: each edge-scan lane's nearest nodes.
+        self._edge_part_d = ti.Vector.field(NODE_NEIGHBOURS, ti.f32, shape=graph.capacity * EDGE_LANES)
+        self._edge_part_i = ti.Vector.field(NODE_NEIGHBOURS, ti.i32, shape=graph.capacity * EDGE_LANES)
         self._identity = IdentityNodeInit()
 
     # ------------------------------------------------------------------ host API
@@ -653,11 +667,41 @@ class GraphBuilder:
 
     @ti.kernel
     def _kernel_node_edges(self, max_d2: ti.f32):
-        """Every live node's NODE_NEIGHBOURS nearest other nodes closer than sqrt(max_d2) m."""
+        """Every live node's NODE_NEIGHBOURS nearest other nodes closer than sqrt(max_d2) m, in
+        the order (squared distance, index): EDGE_LANES threads a node each scan every
+        EDGE_LANES-th node, one thread a node merges their lists. A scan of every node rather
+        than a ring search of the index: a node with few neighbours searches rings out to the
+        edge limit, and the slowest such thread set the launch's time (0.3 ms a frame, H200)."""
         g = self.graph
+        L = ti.static(EDGE_LANES)
+        K = ti.static(NODE_NEIGHBOURS)
+        for t in range(g.capacity * L):
+            k = t // L
+            n = g.count[None]
+            if k < n:
+                lane = t % L
+                q = g.ref_pos[k]
+                bd = ti.Vector([max_d2] * K, dt=ti.f32)
+                bi = ti.Vector([-1] * K, dt=ti.i32)
+                for m in range((n - lane + L - 1) // L):
+                    j = lane + m * L
+                    d = g.ref_pos[j] - q
+                    d2 = d.dot(d)
+                    if j != k and d2 < max_d2:
+                        bd, bi = _func_insert_k(bd, bi, d2, j)
+                self._edge_part_d[t] = bd
+                self._edge_part_i[t] = bi
         for k in range(g.capacity):
             if k < g.count[None]:
-                g.neighbours[k] = _func_nearest_others(self.knn.grid, g.ref_pos[k], k, max_d2)
+                bd = ti.Vector([max_d2] * K, dt=ti.f32)
+                bi = ti.Vector([-1] * K, dt=ti.i32)
+                for lane in range(L):
+                    pd = self._edge_part_d[k * L + lane]
+                    pi = self._edge_part_i[k * L + lane]
+                    for s in ti.static(range(K)):
+                        if pi[s] >= 0:
+                            bd, bi = _func_insert_k(bd, bi, pd[s], pi[s])
+                g.neighbours[k] = bi
 
     @ti.kernel
     def _kernel_node_weights(self, start: ti.i32, count: ti.i32):
