@@ -64,12 +64,6 @@ log = logging.getLogger("tifusion.graph_build")
 # Coordinates (metres) beyond this are not sampled: they would overflow the voxel coordinates.
 MAX_COORD_M = 1.0e4
 
-# A finite stand-in for "no bound" (fast math may fold comparisons with inf).
-_NO_BOUND = 1.0e30
-
-# Relative shrink of the ring search's stop bound (squared f32 distances carry ~1e-7 error).
-_BOUND_REL_SHRINK = 1e-6
-
 # Slack of the voxel box pruning, absolute metres and relative to the coordinate magnitude.
 _VOXEL_SLACK_ABS_M = 1e-6
 _VOXEL_SLACK_REL = 4e-7
@@ -119,8 +113,8 @@ class GraphBuildOptions:
     """A sampling call with at most this many candidates (at most ``SERIAL_DECIDE_CAPACITY``)
     decides them in one thread against the list of those already accepted, in the same
     (colour, cell, sub-voxel) order and with the same distance test as the 8 colour passes,
-    so with the same result: a growth step's few dozen candidates take tens of microseconds
-    there instead of eight passes of 125-voxel searches. 0: always the colour passes."""
+    so with the same result: a growth step's few dozen candidates then cost one short loop
+    instead of eight passes of 125-voxel searches. 0: always the colour passes."""
 
     def validate(self) -> "GraphBuildOptions":
         """Raise ValueError on an out-of-range option; return self."""
@@ -209,45 +203,6 @@ def _func_any_within(grid: ti.template(), q, radius):
 
 
 @ti.func
-def _func_shell_offset(r, t):
-    """Offset of entry t of the cells at Chebyshev distance exactly r (24 r² + 2 of them, 1 for
-    r = 0): the two z faces, then the two y faces without their z rims, then the x faces."""
-    off = ti.Vector([0, 0, 0])
-    if r > 0:
-        s = 2 * r + 1
-        m = s - 2
-        if t < 2 * s * s:
-            rem = t % (s * s)
-            off = ti.Vector([rem % s - r, rem // s - r, r if t >= s * s else -r])
-        elif t < 2 * s * s + 2 * s * m:
-            u = t - 2 * s * s
-            rem = u % (s * m)
-            off = ti.Vector([rem % s - r, r if u >= s * m else -r, rem // s - r + 1])
-        else:
-            u = t - 2 * s * s - 2 * s * m
-            rem = u % (m * m)
-            off = ti.Vector([r if u >= m * m else -r, rem % m - r + 1, rem // m - r + 1])
-    return off
-
-
-@ti.func
-def _func_outside_bound(grid: ti.template(), q, cc, r):
-    """Lower bound (metres) on the distance from q to any grid point outside the cells within
-    Chebyshev distance r of cell cc (the faces of that block on the sides where occupied cells
-    remain); _NO_BOUND once the block covers the whole occupied range."""
-    h = grid.cell_size[None]
-    o = grid.origin[None]
-    hi = grid.cell_hi[None]
-    bound = _NO_BOUND
-    for a in ti.static(range(3)):
-        if cc[a] + r < hi[a]:
-            bound = ti.min(bound, ti.max(o[a] + ti.cast(cc[a] + r + 1, ti.f32) * h - q[a], 0.0))
-        if cc[a] - r > 0:
-            bound = ti.min(bound, ti.max(q[a] - (o[a] + ti.cast(cc[a] - r, ti.f32) * h), 0.0))
-    return bound
-
-
-@ti.func
 def _func_insert_k(best_d2, best_i, d2, j):
     """Insert (d2, j) into a K-list sorted by (squared distance, index) if it beats the last."""
     K = ti.static(best_d2.n)
@@ -260,63 +215,6 @@ def _func_insert_k(best_d2, best_i, d2, j):
                 best_d2[w], best_i[w] = best_d2[w - 1], best_i[w - 1]
                 best_d2[w - 1], best_i[w - 1] = td, tj
     return best_d2, best_i
-
-
-@ti.func
-def ti_grid_nearest_k(grid: ti.template(), q, self_index, max_d2, K: ti.template()):
-    """The K nearest grid points to q other than ``self_index`` (−1: none excluded), closer than
-    sqrt(max_d2) metres: (indices ivecK, nearest first, ties by smaller index, −1 padding; their
-    squared distances vecK f32, m², ``max_d2`` in the padding).
-
-    Ring search: scan the cells at Chebyshev distance r = 0, 1, ... from q's cell (skipping cells
-    whose box is farther than the current worst), and stop once nothing outside the rings can
-    beat the worst kept distance (which starts at max_d2) — or once the rings cover every
-    occupied cell, so an unbounded search (max_d2 huge) is exact too.
-    """
-    best_d2 = ti.Vector([max_d2] * K, dt=ti.f32)
-    best_i = ti.Vector([-1] * K, dt=ti.i32)
-    if grid.count[None] > 0:
-        h = grid.cell_size[None]
-        o = grid.origin[None]
-        hi = grid.cell_hi[None]
-        slack = grid.bound_slack[None]
-        top = ti.cast(hi, ti.f32) + 1.0
-        cc = ti.math.clamp(ti.cast(ti.floor(ti.math.clamp((q - o) / h, -1.0, top)), ti.i32), 0, hi)
-        r = 0
-        done = 0
-        while done == 0:
-            n_shell = 1
-            if r > 0:
-                n_shell = 24 * r * r + 2
-            for t in range(n_shell):
-                c = cc + _func_shell_offset(r, t)
-                if (c >= 0).all() and (c <= hi).all():
-                    lo = o + ti.cast(c, ti.f32) * h
-                    gap = ti.max(ti.max(lo - q, q - (lo + h)), 0.0)
-                    gap = ti.max(gap - slack, 0.0)
-                    if gap.dot(gap) <= best_d2[K - 1]:
-                        n = grid.cell_count[c]
-                        st = grid.cell_start[c]
-                        for u in range(st, st + n):
-                            j = grid.sorted_index[u]
-                            d = grid.sorted_position[u] - q
-                            d2 = d.dot(d)
-                            if j != self_index and d2 < max_d2 and (
-                                    d2 < best_d2[K - 1] or (d2 == best_d2[K - 1] and j < best_i[K - 1])):
-                                best_d2[K - 1] = d2
-                                best_i[K - 1] = j
-                                for w in ti.static(range(K - 1, 0, -1)):
-                                    if best_d2[w] < best_d2[w - 1] or (best_d2[w] == best_d2[w - 1]
-                                                                       and best_i[w] < best_i[w - 1]):
-                                        td, tj = best_d2[w], best_i[w]
-                                        best_d2[w], best_i[w] = best_d2[w - 1], best_i[w - 1]
-                                        best_d2[w - 1], best_i[w - 1] = td, tj
-            bound = _func_outside_bound(grid, q, cc, r)
-            safe = bound * (1.0 - _BOUND_REL_SHRINK) - slack
-            if bound >= _NO_BOUND or (safe > 0.0 and best_d2[K - 1] < safe * safe):
-                done = 1
-            r += 1
-    return best_i, best_d2
 
 
 # ---------------------------------------------------------------------------- the builder
