@@ -32,17 +32,12 @@ them when the graph is empty: the first frame; only the uncovered ones afterward
 3. New nodes get the transform of the ``node_init`` hook (identity by default; SurfelWarp blends
    the warp of the existing nodes at the new node's position: pass an object with a ``@ti.func
    node_dq(self, position)`` returning the (real wxyz, dual wxyz) vec8; it runs inside the
-   sampling kernel while the node index still holds the nodes from before the call; a hook
-   with ``deferred = True`` instead has ``@ti.func init_range(self, result)`` called once at
-   the kernel's top level after the append, to set nodes ``result[None][0]..graph.count-1`` in
-   loops of its own,
-   as ``surfel_fusion.BlendedNodeInit`` does). Their live position is their reference position,
-   their on-body flag the source surfel's.
+   sampling kernel while the node index still holds the nodes from before the call). Their live
+   position is their reference position, their on-body flag the source surfel's.
 
 After nodes are added the node index (a ``PointHashGrid`` over the node positions, owned by a
 ``BodyKNN``) is rebuilt and every node's edges recomputed (``update_edges``): its 8 nearest other
-nodes closer than ``max_edge_length`` (20 cm), exact, ties to the smaller index, by a scan of
-every node split over ``EDGE_LANES`` threads a node (a few thousand nodes at most). Surfel →
+nodes closer than ``max_edge_length`` (20 cm), exact, by a ring search on that grid. Surfel →
 node neighbours (``update_surfel_nodes``) are the exact 4 nearest nodes of a surfel row range
 from ``BodyKNN.query_range`` on the same grid, reweighted w_k = exp(−d_k²/(2 r_node²)),
 normalised.
@@ -64,18 +59,18 @@ log = logging.getLogger("tifusion.graph_build")
 # Coordinates (metres) beyond this are not sampled: they would overflow the voxel coordinates.
 MAX_COORD_M = 1.0e4
 
+# A finite stand-in for "no bound" (fast math may fold comparisons with inf).
+_NO_BOUND = 1.0e30
+
+# Relative shrink of the ring search's stop bound (squared f32 distances carry ~1e-7 error).
+_BOUND_REL_SHRINK = 1e-6
+
 # Slack of the voxel box pruning, absolute metres and relative to the coordinate magnitude.
 _VOXEL_SLACK_ABS_M = 1e-6
 _VOXEL_SLACK_REL = 4e-7
 
 # The identity transform as Python floats (a compile-time constant of the kernels).
 _DQ_IDENTITY = [float(x) for x in DQ_IDENTITY]
-
-# Threads a node of the edge scan (GraphBuilder.update_edges).
-EDGE_LANES = 8
-
-# Accepted-candidate list of the one-thread decision (GraphBuildOptions.serial_decide_max).
-SERIAL_DECIDE_CAPACITY = 512
 
 # Counters of the last sampling call (``GraphBuilder.stats``).
 STAT_NAMES = ("sources", "out_of_domain", "candidates", "rejected_by_existing", "cells_dropped",
@@ -109,13 +104,6 @@ class GraphBuildOptions:
     """Cell edge of the node index grid, in units of r_node; None lets PointHashGrid pick it
     from the nodes' extent."""
 
-    serial_decide_max: int = 256
-    """A sampling call with at most this many candidates (at most ``SERIAL_DECIDE_CAPACITY``)
-    decides them in one thread against the list of those already accepted, in the same
-    (colour, cell, sub-voxel) order and with the same distance test as the 8 colour passes,
-    so with the same result: a growth step's few dozen candidates then cost one short loop
-    instead of eight passes of 125-voxel searches. 0: always the colour passes."""
-
     def validate(self) -> "GraphBuildOptions":
         """Raise ValueError on an out-of-range option; return self."""
         for name in ("voxel_factor", "spacing_factor", "coverage_factor", "max_edge_length"):
@@ -127,10 +115,6 @@ class GraphBuildOptions:
                              f"2 · voxel_factor ({2.0 * self.voxel_factor})")
         if self.source_on_body not in (-1, 0, 1):
             raise ValueError(f"GraphBuildOptions.source_on_body must be -1, 0 or 1, not {self.source_on_body}")
-        m = self.serial_decide_max
-        if not (isinstance(m, int) and 0 <= m <= SERIAL_DECIDE_CAPACITY):
-            raise ValueError(f"GraphBuildOptions.serial_decide_max must be an integer in "
-                             f"[0, {SERIAL_DECIDE_CAPACITY}], not {m!r}")
         c = self.index_cell_factor
         if c is not None and not (c > 0.0 and math.isfinite(c)):
             raise ValueError(f"GraphBuildOptions.index_cell_factor must be > 0 or None, not {c}")
@@ -203,18 +187,107 @@ def _func_any_within(grid: ti.template(), q, radius):
 
 
 @ti.func
-def _func_insert_k(best_d2, best_i, d2, j):
-    """Insert (d2, j) into a K-list sorted by (squared distance, index) if it beats the last."""
-    K = ti.static(best_d2.n)
-    if d2 < best_d2[K - 1] or (d2 == best_d2[K - 1] and j < best_i[K - 1]):
-        best_d2[K - 1] = d2
-        best_i[K - 1] = j
-        for w in ti.static(range(K - 1, 0, -1)):
-            if best_d2[w] < best_d2[w - 1] or (best_d2[w] == best_d2[w - 1] and best_i[w] < best_i[w - 1]):
-                td, tj = best_d2[w], best_i[w]
-                best_d2[w], best_i[w] = best_d2[w - 1], best_i[w - 1]
-                best_d2[w - 1], best_i[w - 1] = td, tj
-    return best_d2, best_i
+def _func_shell_offset(r, t):
+    """Offset of entry t of the cells at Chebyshev distance exactly r (24 r² + 2 of them, 1 for
+    r = 0): the two z faces, then the two y faces without their z rims, then the x faces."""
+    off = ti.Vector([0, 0, 0])
+    if r > 0:
+        s = 2 * r + 1
+        m = s - 2
+        if t < 2 * s * s:
+            rem = t % (s * s)
+            off = ti.Vector([rem % s - r, rem // s - r, r if t >= s * s else -r])
+        elif t < 2 * s * s + 2 * s * m:
+            u = t - 2 * s * s
+            rem = u % (s * m)
+            off = ti.Vector([rem % s - r, r if u >= s * m else -r, rem // s - r + 1])
+        else:
+            u = t - 2 * s * s - 2 * s * m
+            rem = u % (m * m)
+            off = ti.Vector([r if u >= m * m else -r, rem % m - r + 1, rem // m - r + 1])
+    return off
+
+
+@ti.func
+def _func_outside_bound(grid: ti.template(), q, cc, r):
+    """Lower bound (metres) on the distance from q to any grid point outside the cells within
+    Chebyshev distance r of cell cc (the faces of that block on the sides where occupied cells
+    remain); _NO_BOUND once the block covers the whole occupied range."""
+    h = grid.cell_size[None]
+    o = grid.origin[None]
+    hi = grid.cell_hi[None]
+    bound = _NO_BOUND
+    for a in ti.static(range(3)):
+        if cc[a] + r < hi[a]:
+            bound = ti.min(bound, ti.max(o[a] + ti.cast(cc[a] + r + 1, ti.f32) * h - q[a], 0.0))
+        if cc[a] - r > 0:
+            bound = ti.min(bound, ti.max(q[a] - (o[a] + ti.cast(cc[a] - r, ti.f32) * h), 0.0))
+    return bound
+
+
+@ti.func
+def _func_nearest_others(grid: ti.template(), q, self_index, max_d2):
+    """The NODE_NEIGHBOURS nearest grid points to q other than ``self_index``, closer than
+    sqrt(max_d2) metres: indices (ivec8, nearest first, ties by smaller index, -1 padding)."""
+    best_i, _ = ti_grid_nearest_k(grid, q, self_index, max_d2, NODE_NEIGHBOURS)
+    return best_i
+
+
+@ti.func
+def ti_grid_nearest_k(grid: ti.template(), q, self_index, max_d2, K: ti.template()):
+    """The K nearest grid points to q other than ``self_index`` (−1: none excluded), closer than
+    sqrt(max_d2) metres: (indices ivecK, nearest first, ties by smaller index, −1 padding; their
+    squared distances vecK f32, m², ``max_d2`` in the padding).
+
+    Ring search: scan the cells at Chebyshev distance r = 0, 1, ... from q's cell (skipping cells
+    whose box is farther than the current worst), and stop once nothing outside the rings can
+    beat the worst kept distance (which starts at max_d2) — or once the rings cover every
+    occupied cell, so an unbounded search (max_d2 huge) is exact too.
+    """
+    best_d2 = ti.Vector([max_d2] * K, dt=ti.f32)
+    best_i = ti.Vector([-1] * K, dt=ti.i32)
+    if grid.count[None] > 0:
+        h = grid.cell_size[None]
+        o = grid.origin[None]
+        hi = grid.cell_hi[None]
+        slack = grid.bound_slack[None]
+        top = ti.cast(hi, ti.f32) + 1.0
+        cc = ti.math.clamp(ti.cast(ti.floor(ti.math.clamp((q - o) / h, -1.0, top)), ti.i32), 0, hi)
+        r = 0
+        done = 0
+        while done == 0:
+            n_shell = 1
+            if r > 0:
+                n_shell = 24 * r * r + 2
+            for t in range(n_shell):
+                c = cc + _func_shell_offset(r, t)
+                if (c >= 0).all() and (c <= hi).all():
+                    lo = o + ti.cast(c, ti.f32) * h
+                    gap = ti.max(ti.max(lo - q, q - (lo + h)), 0.0)
+                    gap = ti.max(gap - slack, 0.0)
+                    if gap.dot(gap) <= best_d2[K - 1]:
+                        n = grid.cell_count[c]
+                        st = grid.cell_start[c]
+                        for u in range(st, st + n):
+                            j = grid.sorted_index[u]
+                            d = grid.sorted_position[u] - q
+                            d2 = d.dot(d)
+                            if j != self_index and d2 < max_d2 and (
+                                    d2 < best_d2[K - 1] or (d2 == best_d2[K - 1] and j < best_i[K - 1])):
+                                best_d2[K - 1] = d2
+                                best_i[K - 1] = j
+                                for w in ti.static(range(K - 1, 0, -1)):
+                                    if best_d2[w] < best_d2[w - 1] or (best_d2[w] == best_d2[w - 1]
+                                                                       and best_i[w] < best_i[w - 1]):
+                                        td, tj = best_d2[w], best_i[w]
+                                        best_d2[w], best_i[w] = best_d2[w - 1], best_i[w - 1]
+                                        best_d2[w - 1], best_i[w - 1] = td, tj
+            bound = _func_outside_bound(grid, q, cc, r)
+            safe = bound * (1.0 - _BOUND_REL_SHRINK) - slack
+            if bound >= _NO_BOUND or (safe > 0.0 and best_d2[K - 1] < safe * safe):
+                done = 1
+            r += 1
+    return best_i, best_d2
 
 
 # ---------------------------------------------------------------------------- the builder
@@ -261,11 +334,6 @@ class GraphBuilder:
         #: () ivec8 i32: (first new node, node count after, index stale, nodes refused by the
         #: capacity, cells dropped, sources out of the voxel domain, graph.dropped, 0): one host read a call.
         self._result = ti.Vector.field(8, ti.i32, shape=())
-        #: (SERIAL_DECIDE_CAPACITY,) vec3 f32, metres: the accepted candidates of a one-thread decision.
-        self._accepted_pos = ti.Vector.field(3, ti.f32, shape=SERIAL_DECIDE_CAPACITY)
-        #: (node cap · EDGE_LANES,) vec8 f32 m² / ivec8: each edge-scan lane's nearest nodes.
-        self._edge_part_d = ti.Vector.field(NODE_NEIGHBOURS, ti.f32, shape=graph.capacity * EDGE_LANES)
-        self._edge_part_i = ti.Vector.field(NODE_NEIGHBOURS, ti.i32, shape=graph.capacity * EDGE_LANES)
         self._identity = IdentityNodeInit()
 
     # ------------------------------------------------------------------ host API
@@ -298,8 +366,7 @@ class GraphBuilder:
         start, count = self._surfel_range(start, count)
         opt = self.options.validate()
         self._kernel_sample(start, count, float(opt.voxel_factor), float(opt.spacing_factor),
-                            float(opt.coverage_factor), int(opt.source_on_body), int(opt.serial_decide_max),
-                            node_init or self._identity)
+                            float(opt.coverage_factor), int(opt.source_on_body), node_init or self._identity)
         first, after, stale, refused, cells_dropped, outside, dropped_total, _ = (
             int(x) for x in self._result.to_numpy())
         #: (node count, graph.dropped) after the last sampling call (from its one read).
@@ -364,8 +431,7 @@ class GraphBuilder:
 
     @ti.kernel
     def _kernel_sample(self, start: ti.i32, count: ti.i32, voxel_factor: ti.f32, spacing_factor: ti.f32,
-                       coverage_factor: ti.f32, source_on_body: ti.i32, serial_max: ti.i32,
-                       node_init: ti.template()):
+                       coverage_factor: ti.f32, source_on_body: ti.i32, node_init: ti.template()):
         """Node sampling among surfel rows start..start+count-1 (see the module docstring)."""
         s = self.surfels
         g = self.graph
@@ -474,34 +540,10 @@ class GraphBuilder:
                         else:
                             ti.atomic_add(self._stats[_ST_CELLS_DROPPED], 1)
 
-        # 7. The spacing rule, one colour of cells after another (see the module docstring); a
-        #    few candidates (serial_max) in one thread against the accepted list, same order.
-        n_cand = self._stats[_ST_CANDIDATES]
-        if n_cand <= serial_max:
-            n_acc = 0
-            s2 = self._spacing[None] * self._spacing[None]
-            for colour in range(8):
-                for t in range(ti.min(g.n_cells[None], CELLS)):
-                    cell = g.cell_list[t]
-                    if (cell[0] & 1) + 2 * (cell[1] & 1) + 4 * (cell[2] & 1) == colour:
-                        for sub in range(8):
-                            u = 2 * cell + _func_sub_offset(sub)
-                            if g.voxel_key[u] != 0 and g.voxel_state[u] == VOXEL_UNDECIDED:
-                                p = g.voxel_pos[u]
-                                conflict = 0
-                                for a in range(n_acc):
-                                    d = self._accepted_pos[a] - p
-                                    if d.dot(d) < s2:
-                                        conflict = 1
-                                if conflict == 1:
-                                    g.voxel_state[u] = VOXEL_REJECTED
-                                else:
-                                    g.voxel_state[u] = VOXEL_ACCEPTED
-                                    self._accepted_pos[n_acc] = p
-                                    n_acc += 1
+        # 7. The spacing rule, one colour of cells after another (see the module docstring).
         for colour in ti.static(range(8)):
             for t in range(CELLS):
-                if t < g.n_cells[None] and self._stats[_ST_CANDIDATES] > serial_max:
+                if t < g.n_cells[None]:
                     cell = g.cell_list[t]
                     if (cell[0] & 1) + 2 * (cell[1] & 1) + 4 * (cell[2] & 1) == colour:
                         self._func_decide_cell(cell)
@@ -520,15 +562,9 @@ class GraphBuilder:
                             p = g.voxel_pos[u]
                             g.ref_pos[k] = p
                             g.live_pos[k] = p
-                            if ti.static(getattr(node_init, "deferred", False)):
-                                g.dq[k] = ti.Vector(_DQ_IDENTITY, dt=ti.f32)
-                            else:
-                                g.dq[k] = node_init.node_dq(p)
+                            g.dq[k] = node_init.node_dq(p)
                             g.neighbours[k] = ti.Vector([-1] * NODE_NEIGHBOURS, dt=ti.i32)
                             g.on_body[k] = s.on_body[g.voxel_src[u]]
-        # 9. A deferred hook initialises the new nodes' transforms in its own parallel loops.
-        if ti.static(getattr(node_init, "deferred", False)):
-            node_init.init_range(self._result)
         self._result[None][1] = g.count[None]
         self._result[None][3] = self._stats[_ST_ACCEPTED] - self._stats[_ST_APPENDED]
         self._result[None][4] = self._stats[_ST_CELLS_DROPPED]
@@ -565,41 +601,11 @@ class GraphBuilder:
 
     @ti.kernel
     def _kernel_node_edges(self, max_d2: ti.f32):
-        """Every live node's NODE_NEIGHBOURS nearest other nodes closer than sqrt(max_d2) m, in
-        the order (squared distance, index): EDGE_LANES threads a node each scan every
-        EDGE_LANES-th node, one thread a node merges their lists. A scan of every node rather
-        than a ring search of the index: a node with few neighbours searches rings out to the
-        edge limit, and the slowest such thread set the launch's time (0.3 ms a frame, H200)."""
+        """Every live node's NODE_NEIGHBOURS nearest other nodes closer than sqrt(max_d2) m."""
         g = self.graph
-        L = ti.static(EDGE_LANES)
-        K = ti.static(NODE_NEIGHBOURS)
-        for t in range(g.capacity * L):
-            k = t // L
-            n = g.count[None]
-            if k < n:
-                lane = t % L
-                q = g.ref_pos[k]
-                bd = ti.Vector([max_d2] * K, dt=ti.f32)
-                bi = ti.Vector([-1] * K, dt=ti.i32)
-                for m in range((n - lane + L - 1) // L):
-                    j = lane + m * L
-                    d = g.ref_pos[j] - q
-                    d2 = d.dot(d)
-                    if j != k and d2 < max_d2:
-                        bd, bi = _func_insert_k(bd, bi, d2, j)
-                self._edge_part_d[t] = bd
-                self._edge_part_i[t] = bi
         for k in range(g.capacity):
             if k < g.count[None]:
-                bd = ti.Vector([max_d2] * K, dt=ti.f32)
-                bi = ti.Vector([-1] * K, dt=ti.i32)
-                for lane in range(L):
-                    pd = self._edge_part_d[k * L + lane]
-                    pi = self._edge_part_i[k * L + lane]
-                    for s in ti.static(range(K)):
-                        if pi[s] >= 0:
-                            bd, bi = _func_insert_k(bd, bi, pd[s], pi[s])
-                g.neighbours[k] = bi
+                g.neighbours[k] = _func_nearest_others(self.knn.grid, g.ref_pos[k], k, max_d2)
 
     @ti.kernel
     def _kernel_node_weights(self, start: ti.i32, count: ti.i32):

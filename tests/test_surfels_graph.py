@@ -16,7 +16,7 @@ from conftest import TOL_F32
 from tifusion.fields.graph import DQ_IDENTITY, NODE_NEIGHBOURS, DeformationGraph
 from tifusion.fields.surfels import (PER_SURFEL, CapacityError, Surfels, np_pack_rgb8, np_unpack_rgb8,
                                      ti_pack_rgb8, ti_unpack_rgb8)
-from tifusion.solvers.graph_build import SERIAL_DECIDE_CAPACITY, GraphBuilder, GraphBuildOptions
+from tifusion.solvers.graph_build import GraphBuilder, GraphBuildOptions
 
 R_NODE = 0.025
 SMALL_CAP = 1000
@@ -449,41 +449,6 @@ def test_sampling_equals_sequential_greedy(rig, rng_seed):
     assert g1["on_body"].all()
 
 
-@pytest.mark.parametrize("serial_max", [0, SERIAL_DECIDE_CAPACITY])
-def test_few_candidates_one_thread_equals_colour_passes(rig, rng_seed, serial_max):
-    """A call with few candidates (the growth steps' case) decides them in one thread
-    (serial_decide_max) or by the 8 colour passes (0): both give the sequential greedy's nodes,
-    first frame and growth next to existing nodes alike."""
-    rng = np.random.default_rng(rng_seed + 19)
-    s, b, graph = rig["surfels"], rig["builder"], rig["graph"]
-    opt = b.options
-    vs = float(np.float32(opt.voxel_factor) * np.float32(R_NODE))
-    i, j = np.meshgrid(np.arange(16), np.arange(14), indexing="ij")
-    k = np.round(2 * np.sin(i / 4.0) * np.cos(j / 5.0))
-    vox = np.stack([i.ravel() - 8, j.ravel() - 5, k.ravel() + 80], axis=1)
-    vox = np.repeat(vox, rng.integers(1, 4, len(vox)), axis=0)
-    points = ((vox + 0.5 + rng.uniform(-0.4, 0.4, vox.shape)) * vs).astype(np.float32)
-    saved = opt.serial_decide_max
-    opt.serial_decide_max = serial_max
-    try:
-        g, n = load_and_initialise(rig, points)
-        stats = b.stats()
-        assert 0 < stats["candidates"] <= SERIAL_DECIDE_CAPACITY
-        ref = np_sample_nodes(points, R_NODE, opt)
-        assert n == len(ref)
-        np.testing.assert_array_equal(sorted_rows(g["ref_pos"]), sorted_rows(points[ref]))
-        # Growth: a second patch beside the first, part of it covered by the first's nodes.
-        more = points + np.float32(9 * vs) * np.array([1, 0, 0], np.float32)
-        start, cnt = s.append_numpy(surfel_rows(more))
-        first, n_new = b.grow(start, cnt)
-        assert first == n and n_new > 0 and 0 < b.stats()["rejected_by_existing"] + b.stats()["candidates"]
-        ref_new = np_sample_nodes(more, R_NODE, opt, existing=g["ref_pos"].astype(np.float64))
-        got = graph.to_numpy()["ref_pos"][n:]
-        np.testing.assert_array_equal(sorted_rows(got), sorted_rows(more[ref_new]))
-    finally:
-        opt.serial_decide_max = saved
-
-
 def test_graph_growth_only_where_uncovered(rig, rng_seed):
     rng = np.random.default_rng(rng_seed + 10)
     s, b, graph = rig["surfels"], rig["builder"], rig["graph"]
@@ -702,42 +667,3 @@ def test_new_node_blends_its_four_nearest_nodes(rig, rng_seed):
     # a DQ and its negative are the same transform: compare up to sign
     sign = np.where(np.sum(out[:, :4] * want[:, :4], axis=1) < 0, -1.0, 1.0)[:, None]
     np.testing.assert_allclose(sign * out, want, atol=2e-5)
-
-
-def test_growth_blends_new_nodes_from_the_old_ones(rig, rng_seed):
-    """Growth with ``BlendedNodeInit`` (its lane-parallel ``init_range``): every new node's
-    transform is the float64 blend of the 4 nearest old nodes (cKDTree, ties aside) with the
-    Gaussian weights; old nodes keep theirs; the 4-NN from the lanes' merge equals one scan's."""
-    from tifusion.solvers.dualquat import np_dq_blend, np_random_unit_dq
-    from tifusion.surfel_fusion import BlendedNodeInit
-
-    rng = np.random.default_rng(rng_seed + 16)
-    s, b, graph = rig["surfels"], rig["builder"], rig["graph"]
-    ball, _ = sphere(rng, 6000)
-    g0, n0 = load_and_initialise(rig, ball)
-    dq = np_random_unit_dq(rng, n0, max_angle=0.5, trans_scale=0.05).astype(np.float32)
-    g0["dq"] = dq
-    graph.from_numpy({k: g0[k] for k in ("ref_pos", "live_pos", "dq", "neighbours", "on_body")}
-                     | {"node_radius": R_NODE})
-    b.build_index()
-    f, _ = plane(rng, 4000, (-0.25, -0.05, 1.25), (1, 0, 0), (0, 0, 1))
-    start, cnt = s.append_numpy(surfel_rows(f))
-    init = BlendedNodeInit(graph, b.knn.grid)
-    first, n_new = b.grow(start, cnt, node_init=init)
-    assert first == n0 and n_new > BlendedNodeInit.LANES
-    g = graph.to_numpy()
-    np.testing.assert_array_equal(g["dq"][:n0], dq)
-    new = g["ref_pos"][n0:].astype(np.float64)
-    d, idx = cKDTree(g0["ref_pos"].astype(np.float64)).query(new, k=4)
-    w = np.exp(-(d ** 2 - d[:, :1] ** 2) / (2.0 * R_NODE ** 2))
-    want = np_dq_blend(dq[idx].astype(np.float64), w)
-    got = g["dq"][n0:]
-    sign = np.where(np.sum(got[:, :4] * want[:, :4], axis=1) < 0, -1.0, 1.0)[:, None]
-    np.testing.assert_allclose(sign * got, want, atol=2e-5)
-    # The same transforms as the one-thread scan (node_dq) at the new nodes' positions.
-    out = np.zeros((n_new, 8), np.float32)
-    graph.from_numpy({k: g0[k] for k in ("ref_pos", "live_pos", "dq", "neighbours", "on_body")}
-                     | {"node_radius": R_NODE})
-    b.build_index()
-    _kernel_node_init(init, g["ref_pos"][n0:].copy(), out)
-    np.testing.assert_array_equal(out, got)

@@ -106,40 +106,16 @@ class BlendedNodeInit:
     ``grid``: the ``GraphBuilder``'s node index, which holds exactly the nodes that existed
     before the growth call while it samples (the sampler appends nothing when it is stale), so
     its count is the number of nodes that may be blended. The 4 nearest come from a scan of
-    those nodes, ties to the smaller node index (the order (squared distance, index)).
-
-    Two ways in: ``node_dq(position)``, one thread scanning every node; and, as the sampler
-    uses it (``deferred``), ``init_range(result)`` after the append: ``LANES`` threads a
-    new node, each scanning every LANES-th node (broadcast loads on a GPU, LANES times shorter
-    loops), then one thread a node merging their lists by (squared distance, index) — the same
-    4 nodes, so the same blend, in two launches' worth of tasks instead of one long serial scan.
+    those nodes, one thread per new node (ties to the smaller node index): the threads read the
+    same node at the same step, so on a GPU the scan is broadcast loads, and it measured faster
+    than the index's ring search (H200, 2026-12-24, kernel profile of the 640×480 wave: the
+    appending task 0.34 ms a frame with the scan, 0.65 ms with the ring search).
     """
-
-    #: threads a new node in ``init_range``.
-    LANES = 16
-    #: the sampler calls ``init_range`` after appending (and writes the identity first).
-    deferred = True
 
     def __init__(self, graph, grid):
         self.graph = graph
         #: a ``PointHashGrid`` over the existing nodes' reference positions (its count is used).
         self.grid = grid
-        n = graph.capacity * self.LANES
-        #: (node cap · LANES,) vec4 f32 m² / ivec4: each lane's 4 nearest (−1 padding).
-        self._part_d = ti.Vector.field(4, ti.f32, shape=n)
-        self._part_i = ti.Vector.field(4, ti.i32, shape=n)
-
-    @ti.func
-    def _func_insert(self, best_d, best_i, d, k):
-        """Insert (d, k) into the (d, index)-sorted 4-list (static indices)."""
-        if d < best_d[3] or (d == best_d[3] and k < best_i[3]):
-            best_d[3] = d
-            best_i[3] = k
-            for s in ti.static(range(3, 0, -1)):
-                if best_d[s] < best_d[s - 1] or (best_d[s] == best_d[s - 1] and best_i[s] < best_i[s - 1]):
-                    best_d[s], best_d[s - 1] = best_d[s - 1], best_d[s]
-                    best_i[s], best_i[s - 1] = best_i[s - 1], best_i[s]
-        return best_d, best_i
 
     @ti.func
     def _func_nearest4(self, position):
@@ -150,12 +126,21 @@ class BlendedNodeInit:
         best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
         best_i = ti.Vector([-1, -1, -1, -1])
         for k in range(n):
-            best_d, best_i = self._func_insert(best_d, best_i, (g.ref_pos[k] - position).norm_sqr(), k)
+            d = (g.ref_pos[k] - position).norm_sqr()
+            if d < best_d[3]:
+                # insert into the sorted 4-list: replace the last, bubble it up (static indices)
+                best_d[3] = d
+                best_i[3] = k
+                for s in ti.static(range(3, 0, -1)):
+                    if best_d[s] < best_d[s - 1]:
+                        best_d[s], best_d[s - 1] = best_d[s - 1], best_d[s]
+                        best_i[s], best_i[s - 1] = best_i[s - 1], best_i[s]
         return best_i, best_d
 
     @ti.func
-    def _func_blend(self, best_i, best_d):
+    def node_dq(self, position):
         g = self.graph
+        best_i, best_d = self._func_nearest4(position)
         out = ti_dq_identity()
         if best_i[0] >= 0:
             r2 = g.node_radius[None] * g.node_radius[None]
@@ -171,45 +156,6 @@ class BlendedNodeInit:
                                ti.Vector([q[2, c] for c in ti.static(range(8))]),
                                ti.Vector([q[3, c] for c in ti.static(range(8))]), w)
         return out
-
-    @ti.func
-    def node_dq(self, position):
-        """(real wxyz, dual wxyz) blend of the 4 nearest indexed nodes at ``position`` (metres)."""
-        best_i, best_d = self._func_nearest4(position)
-        return self._func_blend(best_i, best_d)
-
-    @ti.func
-    def init_range(self, result: ti.template()):
-        """Transforms of nodes ``first..graph.count-1`` (already appended, positions set) from
-        the first ``grid.count`` nodes, ``first = result[None][0]`` (read inside the loops: no
-        serial task for the bounds). Call at a kernel's top level: its two loops are its tasks."""
-        g = self.graph
-        L = ti.static(self.LANES)
-        for t in range(g.capacity * L):
-            first = result[None][0]
-            k = first + t // L
-            if k < g.count[None]:
-                n = self.grid.count[None]
-                p = g.ref_pos[k]
-                best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
-                best_i = ti.Vector([-1, -1, -1, -1])
-                for m in range((n - t % L + L - 1) // L):
-                    j = t % L + m * L
-                    best_d, best_i = self._func_insert(best_d, best_i, (g.ref_pos[j] - p).norm_sqr(), j)
-                self._part_d[t] = best_d
-                self._part_i[t] = best_i
-        for k in range(g.capacity):
-            first = result[None][0]
-            if first <= k and k < g.count[None]:
-                best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
-                best_i = ti.Vector([-1, -1, -1, -1])
-                for lane in range(L):
-                    pd = self._part_d[(k - first) * L + lane]
-                    pi = self._part_i[(k - first) * L + lane]
-                    for s in ti.static(range(4)):
-                        if pi[s] >= 0:
-                            best_d, best_i = self._func_insert(best_d, best_i, pd[s], pi[s])
-                g.dq[k] = self._func_blend(best_i, best_d)
 
 
 @ti.data_oriented
