@@ -667,3 +667,42 @@ def test_new_node_blends_its_four_nearest_nodes(rig, rng_seed):
     # a DQ and its negative are the same transform: compare up to sign
     sign = np.where(np.sum(out[:, :4] * want[:, :4], axis=1) < 0, -1.0, 1.0)[:, None]
     np.testing.assert_allclose(sign * out, want, atol=2e-5)
+
+
+def test_growth_blends_new_nodes_from_the_old_ones(rig, rng_seed):
+    """Growth with ``BlendedNodeInit``: every new node's transform is the float64 blend of the
+    4 nearest old nodes (cKDTree, ties aside) with the Gaussian weights, the same as the hook's
+    ``node_dq`` at that position; old nodes keep theirs."""
+    from tifusion.solvers.dualquat import np_dq_blend, np_random_unit_dq
+    from tifusion.surfel_fusion import BlendedNodeInit
+
+    rng = np.random.default_rng(rng_seed + 16)
+    s, b, graph = rig["surfels"], rig["builder"], rig["graph"]
+    ball, _ = sphere(rng, 6000)
+    g0, n0 = load_and_initialise(rig, ball)
+    dq = np_random_unit_dq(rng, n0, max_angle=0.5, trans_scale=0.05).astype(np.float32)
+    g0["dq"] = dq
+    graph.from_numpy({k: g0[k] for k in ("ref_pos", "live_pos", "dq", "neighbours", "on_body")}
+                     | {"node_radius": R_NODE})
+    b.build_index()
+    f, _ = plane(rng, 4000, (-0.25, -0.05, 1.25), (1, 0, 0), (0, 0, 1))
+    start, cnt = s.append_numpy(surfel_rows(f))
+    init = BlendedNodeInit(graph, b.knn.grid)
+    first, n_new = b.grow(start, cnt, node_init=init)
+    assert first == n0 and n_new > 16
+    g = graph.to_numpy()
+    np.testing.assert_array_equal(g["dq"][:n0], dq)
+    new = g["ref_pos"][n0:].astype(np.float64)
+    d, idx = cKDTree(g0["ref_pos"].astype(np.float64)).query(new, k=4)
+    w = np.exp(-(d ** 2 - d[:, :1] ** 2) / (2.0 * R_NODE ** 2))
+    want = np_dq_blend(dq[idx].astype(np.float64), w)
+    got = g["dq"][n0:]
+    sign = np.where(np.sum(got[:, :4] * want[:, :4], axis=1) < 0, -1.0, 1.0)[:, None]
+    np.testing.assert_allclose(sign * got, want, atol=2e-5)
+    # The same transforms as the one-thread scan (node_dq) at the new nodes' positions.
+    out = np.zeros((n_new, 8), np.float32)
+    graph.from_numpy({k: g0[k] for k in ("ref_pos", "live_pos", "dq", "neighbours", "on_body")}
+                     | {"node_radius": R_NODE})
+    b.build_index()
+    _kernel_node_init(init, g["ref_pos"][n0:].copy(), out)
+    np.testing.assert_array_equal(out, got)
