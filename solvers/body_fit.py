@@ -614,6 +614,8 @@ class BodyFitter:
         ``use_mask``: True uses the frame's mask (its foreground), False segments, None reads
         ``frame.has_mask``. Returns the number of points (one host read). Raises ValueError when
         there are fewer than ``min_points`` (naming the frame) or the keypoints are malformed.
+        ``_uploaded`` / ``_stage``: ``track``'s (its keypoints already in its staged upload; that
+        upload, (array, λ), unpacked first — with a given mask in the same launch as the rest).
         """
         o = self.options
         self._frame = frame
@@ -625,7 +627,7 @@ class BodyFitter:
         zmax_args = (int(keypoints is not None and o.w_keypoint_depth > 0), max(2, int(round(self.width / 160))),
                      float(o.keypoint_min_confidence), float(o.keypoint_depth_margin))
         self.has_keypoints = keypoints is not None
-        if use_mask and _stage is not None and self.fused:
+        if use_mask and _stage is not None and _uploaded and self.fused:
             # ``track``'s start (its staged upload, ``_stage`` = (array, λ)) and the steps below in
             # one launch: the mask, the keypoints' depth bounds, the points at the chosen stride
             self._kernel_track_begin(*_stage, frame, *zmax_args, int(o.data_stride_px))
