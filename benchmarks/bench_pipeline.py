@@ -66,6 +66,9 @@ def main(argv=None):
                          "(kernel launches, uploads, reads, numpy); prints the top functions")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a configuration override (e.g. body_fit.track_iterations=5)")
+    ap.add_argument("--lock", default=None,
+                    help="a lock file: the timed frames (after the warm-up) run while holding it, so "
+                         "several runs started together compile side by side but time one at a time")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -120,6 +123,13 @@ def main(argv=None):
     for i, fr in enumerate(seq.frames(prefetch=4)):
         if i >= args.frames:
             break
+        if args.lock and i == args.warmup:
+            import fcntl
+
+            lock_file = open(args.lock, "a")
+            t_wait = time.perf_counter()
+            fcntl.flock(lock_file, fcntl.LOCK_EX)
+            print(f"warm-up done; waited {time.perf_counter() - t_wait:.1f} s for {args.lock}", flush=True)
         if args.kernel_profile and i == args.warmup:
             ti.sync()
             ti.profiler.clear_kernel_profiler_info()
@@ -154,6 +164,8 @@ def main(argv=None):
             if m is not None:
                 peak = max(peak, m)
     elapsed = time.perf_counter() - t_all
+    if args.lock and args.frames > args.warmup:
+        lock_file.close()
     if prof is not None:
         prof.disable()
     if arch == "cuda":

@@ -113,6 +113,56 @@ def _next_pow2(n: int) -> int:
     return 1 << max(int(n) - 1, 1).bit_length()
 
 
+# ---------------------------------------------------------------------------- one-block helpers
+
+#: Threads of the one-block solve on CUDA (``PCGSolver.solve(block_threads=...)``, the warp
+#: solver's ``pcg_block``): 512 leaves each thread the registers for a 6×6 block and its vectors.
+BLOCK_THREADS = 512
+
+
+def block_solve_available() -> bool:
+    """True where ``PCGSolver._func_block_solve`` runs with more than one thread (CUDA)."""
+    return _ti_impl.current_cfg().arch == ti.cuda
+
+
+@ti.func
+def _block_barrier(BD: ti.template()):
+    if ti.static(BD > 1):
+        ti.simt.block.sync()
+
+
+@ti.func
+def _block_sum3(t, BD: ti.template(), dtype: ti.template(), a, b, c):
+    """The block's sums of three per-thread values, as ``dtype`` (a tree in shared memory of its
+    own, 3·BD values; BD a power of two), the same in every thread. Its barriers also order every
+    global write before the call (the product's atomics) before every read after it; the first
+    one keeps a call from overwriting the scratch while the previous call at the same site is
+    still being read."""
+    ra = ti.cast(a, dtype)
+    rb = ti.cast(b, dtype)
+    rc = ti.cast(c, dtype)
+    if ti.static(BD > 1):
+        s0 = ti.simt.block.SharedArray((BD,), dtype)
+        s1 = ti.simt.block.SharedArray((BD,), dtype)
+        s2 = ti.simt.block.SharedArray((BD,), dtype)
+        _block_barrier(BD)
+        s0[t] = ra
+        s1[t] = rb
+        s2[t] = rc
+        _block_barrier(BD)
+        for lvl in ti.static(range(BD.bit_length() - 2, -1, -1)):
+            h = ti.static(1 << lvl)
+            if t < h:
+                s0[t] = s0[t] + s0[t + h]
+                s1[t] = s1[t] + s1[t + h]
+                s2[t] = s2[t] + s2[t + h]
+            _block_barrier(BD)
+        ra = s0[0]
+        rb = s1[0]
+        rc = s2[0]
+    return ra, rb, rc
+
+
 # ---------------------------------------------------------------------------- block inverse
 
 
@@ -1170,6 +1220,178 @@ class PCGSolver:
         run)."""
         self.active[None] = self._func_cg2_bookkeeping(n + 1, tol2, check_every)
 
+    # -------------------------------------------------- the whole solve in one thread block
+    @ti.func
+    def _func_block_solve(self, t, BD: ti.template(), op: ti.template(), b: ti.template(), lam, tol2,
+                          n_iter, check_every):
+        """A whole cold-start solve (x0 = 0) by the ``BD`` threads of one thread block: set-up,
+        ``n_iter`` iterations of the classic PCG and the results, in **one device task**.
+
+        Call it from every thread ``t`` = 0..BD−1 of a ``for t in range(BD)`` loop placed under
+        ``ti.loop_config(block_dim=BD)``: every thread reaches the same barriers (each branch
+        around a barrier is taken alike by the whole block, being decided on block-reduced
+        values). BD > 1 needs the CUDA backend (block barriers and shared memory); BD = 1 runs
+        the same arithmetic in one thread on any backend (the CPU tests check it so). ``op``
+        is a ``BlockSparseMatrix`` (its pair list is what the threads split).
+
+        Each thread takes the rows t, t + BD, … and the block pairs t, t + BD, …; a product
+        pass adds A p into ``Ap`` with atomics and sums pᵀAp over the pairs (2 p_iᵀ A_ij p_j off
+        the diagonal) in the same pass; dot products are block reductions in shared memory.
+        Afterwards the solver's fields hold what ``_kernel_finish`` reads (x, iterations,
+        residual, converged, status, history) — the same quantities as the launch-per-task
+        paths, whose iterates these equal in exact arithmetic (float rounding differs).
+        On a GPU the launch-per-task iteration pays a device-side launch per task (two a
+        iteration, five for the set-up) and a grid that mostly idles at a few hundred rows; the
+        block runs on one multiprocessor without those gaps."""
+        cap = ti.static(min(self.capacity_rows, b.shape[0]))
+        B = ti.static(self.block_size)
+        lam_ = ti.cast(lam, self.dtype)
+        tol2_ = ti.cast(tol2, self.dtype)
+        n = op.n_rows[None]
+        status = 0
+        if n > cap:
+            n = cap
+            status = _STATUS_ROWS_EXCEEDED
+        n = ti.max(n, 0)
+        n_pairs = ti.min(op.n_pairs[None], op.capacity_pairs)
+        # set-up: x = 0, r = b, bᵀb; the diagonal blocks; M⁻¹, z = p = M⁻¹r, Ap = 0, rᵀz, rᵀr
+        bb_part = ti.cast(0.0, self.dtype)
+        i = t
+        while i < n:
+            self.x[i] = ti.Vector.zero(self.dtype, B)
+            bi = ti.cast(b[i], self.dtype)
+            self.r[i] = bi
+            bb_part += bi.dot(bi)
+            self.diag[i] = ti.Matrix.zero(self.dtype, B, B)
+            i += BD
+        _block_barrier(BD)
+        q = t
+        while q < n_pairs:
+            ri = op.pair_row[q]
+            if ri == op.pair_col[q] and ri < n:
+                D = ti.cast(op.blocks[q], self.dtype)
+                self.diag[ri] = 0.5 * (D + D.transpose())
+            q += BD
+        _block_barrier(BD)
+        rz_part = ti.cast(0.0, self.dtype)
+        rr_part = ti.cast(0.0, self.dtype)
+        i = t
+        while i < n:
+            D = self.diag[i]
+            for k in ti.static(range(B)):
+                D[k, k] += lam_
+            Minv = ti_spd_block_inverse(D)
+            self.Minv[i] = Minv
+            r = self.r[i]
+            z = Minv @ r
+            self.z[i] = z
+            self.p[i] = z
+            self.Ap[i] = ti.Vector.zero(self.dtype, B)
+            rz_part += r.dot(z)
+            rr_part += r.dot(r)
+            i += BD
+        bb, rz, rr = _block_sum3(t, BD, self.dtype, bb_part, rz_part, rr_part)
+        active = 1
+        converged = 0
+        residual = ti.cast(0.0, self.dtype)
+        if bb > 0:
+            residual = ti.sqrt(rr / bb)
+            if rr <= tol2_ * bb:
+                active = 0
+                converged = 1
+        else:
+            active = 0                       # b = 0: x = 0 is the solution (and x is 0)
+            converged = 1
+        if t == 0:
+            self.history[0] = residual
+        it = 0
+        for _k in range(n_iter):
+            if active != 0:
+                # product pass: Ap += A p over the pairs, with pᵀAp; pᵀp over the rows
+                pap_part = ti.cast(0.0, self.dtype)
+                q = t
+                while q < n_pairs:
+                    ri = op.pair_row[q]
+                    cj = op.pair_col[q]
+                    if cj < n:
+                        A = ti.cast(op.blocks[q], self.dtype)
+                        pi = self.p[ri]
+                        if ri != cj:
+                            pj = self.p[cj]
+                            Apj = A @ pj
+                            self.Ap[ri] += Apj
+                            self.Ap[cj] += A.transpose() @ pi
+                            pap_part += 2.0 * pi.dot(Apj)
+                        else:
+                            Api = (0.5 * (A + A.transpose())) @ pi
+                            self.Ap[ri] += Api
+                            pap_part += pi.dot(Api)
+                    q += BD
+                pp_part = ti.cast(0.0, self.dtype)
+                i = t
+                while i < n:
+                    pp_part += self.p[i].dot(self.p[i])
+                    i += BD
+                pap, pp, _unused = _block_sum3(t, BD, self.dtype, pap_part, pp_part, 0.0)
+                den = pap + lam_ * pp
+                if den > 0:
+                    alpha = rz / den
+                    rzn_part = ti.cast(0.0, self.dtype)
+                    rr_part2 = ti.cast(0.0, self.dtype)
+                    i = t
+                    while i < n:
+                        pv = self.p[i]
+                        ap = self.Ap[i] + lam_ * pv
+                        self.x[i] += alpha * pv
+                        r = self.r[i] - alpha * ap
+                        z = self.Minv[i] @ r
+                        self.r[i] = r
+                        self.z[i] = z
+                        self.Ap[i] = ti.Vector.zero(self.dtype, B)
+                        rzn_part += r.dot(z)
+                        rr_part2 += r.dot(r)
+                        i += BD
+                    rzn, rr2, _unused2 = _block_sum3(t, BD, self.dtype, rzn_part, rr_part2, 0.0)
+                    it += 1
+                    rr = rr2
+                    residual = ti.sqrt(rr / bb)
+                    if t == 0 and it < self.history_capacity:
+                        self.history[it] = residual
+                    beta = ti.cast(0.0, self.dtype)
+                    if rz > 0:
+                        beta = rzn / rz
+                    rz = rzn
+                    i = t
+                    while i < n:
+                        self.p[i] = self.z[i] + beta * self.p[i]
+                        i += BD
+                    _block_barrier(BD)
+                    if it % check_every == 0 and rr <= tol2_ * bb:
+                        active = 0
+                        converged = 1
+                else:
+                    active = 0
+                    status |= _STATUS_BREAKDOWN
+        if t == 0:
+            self.n[None] = n
+            self.warm[None] = 0
+            self.bb[None] = bb
+            self.rz[None] = rz
+            self.rr[None] = rr
+            self.residual[None] = residual
+            self.iterations[None] = it
+            self.converged[None] = converged
+            self.status[None] = status
+            self.active[None] = active
+            self.n_loop[None] = n * active
+
+    @ti.kernel
+    def _kernel_block_solve(self, op: ti.template(), b: ti.template(), lam: ti.f64, tol2: ti.f64,
+                            n_iter: ti.i32, check_every: ti.i32, BD: ti.template()):
+        ti.loop_config(block_dim=BD)
+        for t in range(BD):
+            self._func_block_solve(t, BD, op, b, lam, tol2, n_iter, check_every)
+
     # ------------------------------------------------------------------------ kernels
     @ti.kernel
     def _kernel_begin_cold_cg2(self, op: ti.template(), b: ti.template(), lam: ti.f64, tol2: ti.f64):
@@ -1245,7 +1467,8 @@ class PCGSolver:
         """True when the operator offers ``apply_func`` and ``diagonal_blocks_func``."""
         return hasattr(op, "apply_func") and hasattr(op, "diagonal_blocks_func")
 
-    def solve(self, op, b, x, warm_start: bool = False, options: PCGOptions | None = None):
+    def solve(self, op, b, x, warm_start: bool = False, options: PCGOptions | None = None,
+              block_threads: int = 0):
         """Solve (A + λI) x = b; return ``(iterations, residual)`` (also in ``last_result``).
 
         op: a linear operator (see the module doc), e.g. a ``BlockSparseMatrix``; b, x: B-vector
@@ -1253,6 +1476,9 @@ class PCGSolver:
         ``options``: this call's options (default: the solver's). ``residual`` is ‖r‖/‖b‖ of the
         recursive residual at the last iteration. Launch counts are in the module doc; the only
         host read is the final one. Raises RuntimeError when the op's rows exceed a capacity.
+        ``block_threads`` > 0: the whole solve in one launch of one task, by that many threads
+        of one block (``_func_block_solve``; a power of two ≤ 1024, > 1 on CUDA only; a cold
+        start and a ``BlockSparseMatrix``).
         """
         o = (options or self.options).validate()
         if int(op.block_size) != self.block_size:
@@ -1262,7 +1488,16 @@ class PCGSolver:
         every = int(o.check_every)
         warm = 1 if warm_start else 0
         two_task = False
-        if self.is_lean(op):
+        bt = int(block_threads)
+        if bt:
+            if bt & (bt - 1) or not 1 <= bt <= 1024:
+                raise ValueError(f"PCGSolver.solve: block_threads must be a power of two in [1, 1024], not {bt}")
+            if bt > 1 and not block_solve_available():
+                raise ValueError("PCGSolver.solve: block_threads > 1 needs the CUDA backend")
+            if warm_start or not hasattr(op, "pair_row"):
+                raise ValueError("PCGSolver.solve: the one-block solve takes a cold start on a BlockSparseMatrix")
+            self._kernel_block_solve(op, b, lam, tol2, int(o.max_iterations), every, bt)
+        elif self.is_lean(op):
             if warm_start:
                 self._kernel_begin_fused(op, b, x, warm, lam, tol2, True)
                 for _ in range(int(o.max_iterations)):       # launches only, no host read

@@ -107,7 +107,7 @@ from .dualquat import (DQ_NORM_EPS, np_dq_conj, np_dq_from_qt, np_dq_mul, np_dq_
                        np_quat_from_rotvec, np_random_unit_dq, ti_dq_conj, ti_dq_dual, ti_dq_from_twist,
                        ti_dq_identity, ti_dq_mul, ti_dq_normalize, ti_dq_real, ti_dq_transform_normal,
                        ti_dq_transform_point, ti_twist_point_jacobian)
-from .pcg import BlockSparseMatrix, PCGOptions, PCGSolver
+from .pcg import BLOCK_THREADS, BlockSparseMatrix, PCGOptions, PCGSolver, block_solve_available
 from .warp import K_NODES
 
 log = logging.getLogger("tifusion.warp_solver")
@@ -343,11 +343,15 @@ class WarpSolver:
             launch from Python costs tens of µs there, a loop inside one a few), 1 on the CPU
             (where launches are cheap and each unrolled copy adds seconds of compilation per
             solver instance).
+        pcg_block: threads of the one-block PCG (``PCGSolver._func_block_solve``: a step's whole
+            PCG in one task of one thread block, one launch), 0 for the launch-per-task
+            iterations above. None: ``TIFUSION_PCG_BLOCK`` when set (a benchmark's switch), else
+            0. Values > 1 need CUDA; 1 runs the same code in one thread anywhere (tests).
     """
 
     def __init__(self, surfels, graph, frame, options: WarpSolverOptions | None = None,
                  pairs_per_node: int = 32, history_capacity: int = 64, pcg_unroll: int | None = None,
-                 extra_rows: int = 0, extra_pairs: int = 0):
+                 extra_rows: int = 0, extra_pairs: int = 0, pcg_block: int | None = None):
         _require_taichi()
         if int(pairs_per_node) < 1:
             raise ValueError(f"WarpSolver: pairs_per_node must be >= 1, not {pairs_per_node}")
@@ -368,6 +372,16 @@ class WarpSolver:
             raise ValueError(f"WarpSolver: pcg_unroll must be >= 1 or None, not {pcg_unroll}")
         #: PCG iterations per launch (0: all of a step's).
         self.pcg_unroll = int(pcg_unroll)
+        if pcg_block is None:
+            pcg_block = int(os.environ.get("TIFUSION_PCG_BLOCK") or 0)
+        pcg_block = int(pcg_block)
+        if pcg_block and (pcg_block & (pcg_block - 1) or pcg_block > 1024 or pcg_block < 0):
+            raise ValueError(f"WarpSolver: pcg_block must be 0 or a power of two <= 1024, not {pcg_block}")
+        if pcg_block > 1 and not block_solve_available():
+            raise ValueError(f"WarpSolver: pcg_block = {pcg_block} needs the CUDA backend (1 runs anywhere)")
+        #: threads of the one-block PCG, 0: the launch-per-task iterations (may be changed
+        #: between solves: the kernels take it as a compile-time argument).
+        self.pcg_block = pcg_block
         #: without a coupling, each step's update runs in the next linearisation's launch
         #: (``_kernel_update_linearize``: one launch a step fewer). On by default on CUDA, where a
         #: launch costs tens of µs; off on the CPU, where launches are cheap and the fused kernel
@@ -628,13 +642,13 @@ class WarpSolver:
                              mu_rot, zero_blocks)
 
     @ti.kernel
-    def _kernel_update_linearize(self, n_pcg: ti.i32, tol2: ti.f64, frame: ti.template(), it: ti.i32,
-                                 assemble: ti.i32, lam_data: ti.f32, lam_reg: ti.f32, sigma: ti.f32,
+    def _kernel_update_linearize(self, n_pcg: ti.i32, tol2: ti.f64, close: ti.template(), frame: ti.template(),
+                                 it: ti.i32, assemble: ti.i32, lam_data: ti.f32, lam_reg: ti.f32, sigma: ti.f32,
                                  max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
                                  mu_rot: ti.f32, zero_blocks: ti.i32):
         """``_kernel_step_end`` (the step's update) then ``_kernel_linearize`` at the new
         transforms, in one launch: their tasks run in the same order as the two launches'."""
-        self._func_step_end(n_pcg, tol2)
+        self._func_step_end(n_pcg, tol2, close)
         self._func_linearize(frame, it, assemble, lam_data, lam_reg, sigma, max_dist, min_dot, c_min, only_fg,
                              mu_rot, zero_blocks)
 
@@ -688,15 +702,24 @@ class WarpSolver:
         self._func_pcg_iterations(lam, tol2, m0, n)
 
     @ti.kernel
-    def _kernel_step_end(self, n_pcg: ti.i32, tol2: ti.f64):
-        """Close the PCG after its iteration ``n_pcg``, the solution into ``twist``, then
+    def _kernel_step_block(self, lam: ti.f64, tol2: ti.f64, n: ti.i32, BD: ti.template()):
+        """The step's whole PCG (cold start) in one task of one block of ``BD`` threads."""
+        ti.loop_config(block_dim=BD)
+        for t in range(BD):
+            self.pcg._func_block_solve(t, BD, self.matrix, self.rhs, lam, tol2, n, 1)
+
+    @ti.kernel
+    def _kernel_step_end(self, n_pcg: ti.i32, tol2: ti.f64, close: ti.template()):
+        """Close the PCG after its iteration ``n_pcg`` (``close``: the two-task iteration's
+        bookkeeping; the one-block solve closes itself), the solution into ``twist``, then
         q̂_k ← normalise(dq_from_twist(ξ_k) q̂_k)."""
-        self._func_step_end(n_pcg, tol2)
+        self._func_step_end(n_pcg, tol2, close)
 
     @ti.func
-    def _func_step_end(self, n_pcg, tol2):
+    def _func_step_end(self, n_pcg, tol2, close: ti.template()):
         """``_kernel_step_end``'s body (top-level loops)."""
-        self.pcg._func_close_cg2(n_pcg, tol2, 1)
+        if ti.static(close):
+            self.pcg._func_close_cg2(n_pcg, tol2, 1)
         G = self.graph
         for k in range(ti.static(self.twist.shape[0])):
             if k < self.pcg.n[None]:
@@ -710,15 +733,18 @@ class WarpSolver:
         iterations, then (``update``) the update. Launches only. ``update=False`` leaves the
         update to the caller's next launch (``_kernel_update_linearize``)."""
         lam, tol2, n = float(o.damping), float(o.pcg_tolerance) ** 2, int(o.pcg_iterations)
-        u = max(1, min(self.pcg_unroll or n, n)) if n else 0
-        self._kernel_step_begin(lam, tol2, u)
-        done = u
-        while done < n:
-            k = min(u, n - done)
-            self._kernel_step_iterate(lam, tol2, done + 1, k)
-            done += k
+        if self.pcg_block:
+            self._kernel_step_block(lam, tol2, n, self.pcg_block)
+        else:
+            u = max(1, min(self.pcg_unroll or n, n)) if n else 0
+            self._kernel_step_begin(lam, tol2, u)
+            done = u
+            while done < n:
+                k = min(u, n - done)
+                self._kernel_step_iterate(lam, tol2, done + 1, k)
+                done += k
         if update:
-            self._kernel_step_end(n, tol2)
+            self._kernel_step_end(n, tol2, self.pcg_block == 0)
 
     @ti.kernel
     def _kernel_finish(self):
@@ -788,7 +814,8 @@ class WarpSolver:
         the same launch (``_step(update=False)`` before)."""
         args = self._linearize_args(o, it, assemble, zero_blocks)
         if after_step:
-            self._kernel_update_linearize(int(o.pcg_iterations), float(o.pcg_tolerance) ** 2, *args)
+            self._kernel_update_linearize(int(o.pcg_iterations), float(o.pcg_tolerance) ** 2, self.pcg_block == 0,
+                                          *args)
         else:
             self._kernel_linearize(*args)
 

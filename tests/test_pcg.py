@@ -723,3 +723,61 @@ def test_lean_iteration_matches_classic_iterates(rig64, rng_seed):
         solver.solve(op, rig64["b"], rig64["x"], options=PCGOptions(max_iterations=300, tolerance=1e-10))
         out[name] = solver.last_result
     assert out["lean"].converged and out["lean"].iterations == out["classic"].iterations
+
+
+def _block_threads():
+    """Block sizes of the one-block solve to test: 1 thread everywhere (the same arithmetic,
+    serially), and on CUDA a warp and the default block."""
+    return [1] + ([32, pcg.BLOCK_THREADS] if pcg.block_solve_available() else [])
+
+
+def test_one_block_solve_matches_classic_iterates(rig, rng_seed):
+    """The whole solve in one task (``block_threads``): after 1, 4 and 12 iterations the solution
+    and the residual history agree with the classic launch-per-task iteration (TOL_F64 relative in
+    float64, 32·TOL_F32 in float32), convergence stops both at the same iteration (float64),
+    a converged solve matches numpy's, and b = 0 gives x = 0 at once."""
+    rng = np.random.default_rng(rng_seed + 21)
+    system = random_system(rng, 120)
+    n = system["n"]
+    load(rig, system)
+    solver, A, npd = rig["solver"], rig["A"], rig["np_dtype"]
+    f64 = rig["dtype"] == ti.f64
+    tol = TOL_F64 if f64 else 32 * TOL_F32
+    classic = _ApplyOnly(A)
+    b = rng.normal(size=n * B)
+
+    def run(op, k, bt, tolerance=0.0, rhs=b):
+        write_vec(rig["b"], rhs, npd)
+        write_vec(rig["x"], np.full(n * B, 7.0), npd)        # ignored: a cold start
+        solver.solve(op, rig["b"], rig["x"], options=PCGOptions(max_iterations=k, tolerance=tolerance,
+                                                                regularization=1e-3),
+                     block_threads=bt)
+        return (rig["x"].to_numpy()[:n].reshape(-1).astype(np.float64), solver.residual_history(),
+                solver.last_result)
+
+    for bt in _block_threads():
+        for k in (1, 4, 12):
+            xb, hb, rb = run(A, k, bt)
+            xc, hc, rc = run(classic, k, 0)
+            assert rb.iterations == rc.iterations == k, bt
+            assert np.abs(xb - xc).max() <= tol * np.abs(xc).max(), (bt, k)
+            assert np.abs(hb - hc).max() <= tol * hc.max(), (bt, k)
+        if f64:
+            _, _, rb = run(A, 300, bt, tolerance=1e-10)
+            _, _, rc = run(classic, 300, 0, tolerance=1e-10)
+            assert rb.converged and not rb.breakdown and rb.iterations == rc.iterations, bt
+            xb, _, _ = run(A, 400, bt, tolerance=1e-13)
+            ref = np.linalg.solve(rig["A"].to_dense() + 1e-3 * np.eye(n * B), b)
+            assert np.abs(xb - ref).max() <= TOL_SOLVE_MATCH * np.abs(ref).max()
+        xz, hz, rz = run(A, 10, bt, rhs=np.zeros(n * B))
+        assert rz.converged and rz.iterations == 0 and np.all(xz == 0.0) and hz[0] == 0.0
+
+
+def test_one_block_solve_arguments(rig64):
+    with pytest.raises(ValueError, match="power of two"):
+        rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], block_threads=3)
+    with pytest.raises(ValueError, match="cold start"):
+        rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], warm_start=True, block_threads=1)
+    if not pcg.block_solve_available():
+        with pytest.raises(ValueError, match="CUDA"):
+            rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], block_threads=32)

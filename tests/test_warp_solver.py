@@ -640,3 +640,28 @@ def test_unrolled_pcg_launches_match_single_iterations(containers, hinge):
     assert np.allclose(out[0][1], out[1][1], rtol=1e-3) and out[0][1][-1] < out[0][1][0]
     with pytest.raises(ValueError, match="pcg_unroll"):
         WarpSolver(c.surfels, c.graph, c.frame, pcg_unroll=0)
+
+
+def test_one_block_pcg_matches_the_launch_per_task_iterations(containers, hinge):
+    """``pcg_block``: a step's whole PCG in one task of one thread block (one thread on the CPU,
+    the default block on CUDA) gives the launch-per-task path's transforms and energies, to
+    float32 rounding; the solver takes the switch between solves."""
+    from tifusion.solvers.pcg import BLOCK_THREADS, block_solve_available
+
+    c = containers
+    o = WarpSolverOptions(gn_iterations=2, pcg_iterations=6, lambda_reg=2.3)
+    n = len(hinge["nodes"])
+    out = []
+    before = c.solver.pcg_block
+    try:
+        for bt in (0, BLOCK_THREADS if block_solve_available() else 1):
+            c.solver.pcg_block = bt
+            load(c.surfels, c.graph, c.frame, hinge, identity_dq(n))
+            c.solver.solve(o)
+            out.append((c.graph.to_numpy()["dq"].astype(np.float64), c.solver.energy_history()))
+    finally:
+        c.solver.pcg_block = before
+    assert np.abs(out[0][0] - out[1][0]).max() <= TOL_F32
+    assert np.allclose(out[0][1], out[1][1], rtol=1e-3) and out[1][1][-1] < out[1][1][0]
+    with pytest.raises(ValueError, match="pcg_block"):
+        WarpSolver(c.surfels, c.graph, c.frame, pcg_block=3)
