@@ -69,6 +69,10 @@ def main(argv=None):
     ap.add_argument("--lock", default=None,
                     help="a lock file: the timed frames (after the warm-up) run while holding it, so "
                          "several runs started together compile side by side but time one at a time")
+    ap.add_argument("--lock-peers", type=int, default=1,
+                    help="with --lock: the runs started together; each waits (up to 15 min) until all "
+                         "of them have finished their warm-up before it takes the lock, so no run is "
+                         "timed while another still compiles")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -128,6 +132,13 @@ def main(argv=None):
 
             lock_file = open(args.lock, "a")
             t_wait = time.perf_counter()
+            with open(args.lock + ".ready", "a") as ready:
+                ready.write(f"{os.getpid()}\n")
+            while time.perf_counter() - t_wait < 900:
+                with open(args.lock + ".ready") as ready:
+                    if len(ready.read().split()) >= args.lock_peers:
+                        break
+                time.sleep(0.5)
             fcntl.flock(lock_file, fcntl.LOCK_EX)
             print(f"warm-up done; waited {time.perf_counter() - t_wait:.1f} s for {args.lock}", flush=True)
         if args.kernel_profile and i == args.warmup:

@@ -380,6 +380,10 @@ def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
     return np.sort(order[first]).astype(np.int32)
 
 
+# Entries of BodyFitter.fused_params.
+_FUSED_PARAMS = 11
+
+
 @ti.data_oriented
 class BodyFitter:
     """Fits an ``SMPLModel`` to preprocessed frames of H × W pixels (see the module docstring).
@@ -482,6 +486,13 @@ class BodyFitter:
         self.stride_used = ti.field(ti.i32, shape=())
         #: 0-D vec6 f32: (centroid xyz metres, count kept, person pixels at the stride, stride).
         self.stats = ti.Vector.field(6, ti.f32, shape=())
+        #: (_FUSED_PARAMS,) f64: the one-launch LM kernels' weights, written by ``iterate`` only
+        #: when they change (a launch's scalar arguments cost the host µs each, every launch):
+        #: w_data_to_body, w_body_to_data / V, w_kp / 25, keypoint_min_confidence, w_joint_limit,
+        #: w_rot, w_shape, w_keypoint_depth, keypoint_sigma_px (px), keypoints on (0/1),
+        #: occlusion margin (metres; 1e9: off).
+        self.fused_params = ti.field(ti.f64, shape=_FUSED_PARAMS)
+        self._fused_params_host = None
         #: the last ``prepare`` left its statistics on the device unread (``track`` on a GPU
         #: reads them with its result).
         self._stats_pending = False
@@ -1009,12 +1020,15 @@ class BodyFitter:
             if self.block_solve and not block_solve_works(self.U):
                 self.block_solve = False
             o = self.options
-            args = (self.body, self._frame, bool(self._rigid), self.model.num_vertices,
-                    o.w_data_to_body, o.w_body_to_data / self.V,
-                    self._w_kp / 25.0, o.keypoint_min_confidence, o.w_joint_limit, self._w_rot,
-                    o.w_shape, o.w_keypoint_depth, float(sigma), o.keypoint_sigma_px,
-                    1.0 if self.has_keypoints else 0.0,
-                    o.occlusion_margin if o.occlusion_margin > 0 else 1e9)
+            params = (float(o.w_data_to_body), float(o.w_body_to_data / self.V), float(self._w_kp / 25.0),
+                      float(o.keypoint_min_confidence), float(o.w_joint_limit), float(self._w_rot),
+                      float(o.w_shape), float(o.w_keypoint_depth), float(o.keypoint_sigma_px),
+                      1.0 if self.has_keypoints else 0.0,
+                      float(o.occlusion_margin) if o.occlusion_margin > 0 else 1e9)
+            if params != self._fused_params_host:
+                self.fused_params.from_numpy(np.asarray(params, np.float64))
+                self._fused_params_host = params
+            args = (self.body, self._frame, bool(self._rigid), self.model.num_vertices, float(sigma))
             if self._need_eval:
                 self._kernel_eval_current(*args)
                 self._need_eval = False
@@ -1774,16 +1788,15 @@ class BodyFitter:
 
     @ti.kernel
     def _kernel_iterate(self, body: ti.template(), frame: ti.template(), rigid: ti.template(),
-                        n_vertices: ti.i32, w_d2b: ti.f64, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32,
-                        c_lim: ti.f32, c_small: ti.f32, c_shape: ti.f32, c_kpd: ti.f32, sigma: ti.f32,
-                        kp_sigma_px: ti.f64, kp_on: ti.f32, occlusion: ti.f32):
+                        n_vertices: ti.i32, sigma: ti.f32):
         """One LM iteration in one launch (``iterate`` with the exhaustive nearest scan): the
         current rows reweighted at σ, normal equations, the damped solve into x_trial, the body at
         x_trial with its Jacobians, nearest vertices, its rows into the other buffer, and the
         step's acceptance — each stage the same code as the separate kernels', as this kernel's
         tasks. The point count and the keypoint scale (mean depth / f) come from ``prepare``'s
-        fields, not the host."""
-        n_pts, c_d2b, sc = self._func_fused_scalars(frame, w_d2b, sigma, kp_sigma_px, kp_on, occlusion)
+        fields, not the host, the weights from ``fused_params``."""
+        n_pts, c_d2b, sc, c_b2d, c_kp, kp_min_conf, c_lim, c_small, c_shape, c_kpd = \
+            self._func_fused_scalars(frame, sigma)
         self._func_reweight(c_d2b, c_b2d, sigma)
         self._func_normal_equations(n_pts)
         if ti.static(self.block_solve):
@@ -1797,25 +1810,32 @@ class BodyFitter:
         self._func_accept()
 
     @ti.func
-    def _func_fused_scalars(self, frame: ti.template(), w_d2b, sigma, kp_sigma_px, kp_on, occlusion):
-        """The one-launch kernels' point count, data → body weight c_d2b and the 5 scales of
-        ``scales``, from ``prepare``'s fields (in float64, then rounded, as the host computes
-        them for the separate kernels)."""
+    def _func_fused_scalars(self, frame: ti.template(), sigma):
+        """The one-launch kernels' point count, data → body weight c_d2b, the 5 scales of
+        ``scales`` (from ``prepare``'s fields, in float64, then rounded, as the host computes
+        them for the separate kernels) and the other weights of ``fused_params`` as float32:
+        c_b2d, c_kp, kp_min_conf, c_lim, c_small, c_shape, c_kpd (the order of the kernels'
+        former arguments; a top-level stretch, so the caller's first serial task)."""
+        P = ti.static(self.fused_params)
+        w_d2b = P[0]
+        kp_sigma_px = P[8]
+        kp_on = ti.cast(P[9], ti.f32)
+        occlusion = ti.cast(P[10], ti.f32)
         n_pts = ti.min(self.n_points[None], self.P_cap)
         c_d2b = ti.cast(w_d2b / ti.max(ti.cast(n_pts, ti.f64), 1.0), ti.f32)
         kp_scale64 = ti.cast(self.stats[None][2], ti.f64) / ti.cast(frame.intrinsics[None][0], ti.f64)
         sc = ti.Vector([sigma, ti.cast(kp_sigma_px * kp_scale64, ti.f32), ti.cast(kp_scale64, ti.f32), kp_on,
                         occlusion])
-        return n_pts, c_d2b, sc
+        return (n_pts, c_d2b, sc, ti.cast(P[1], ti.f32), ti.cast(P[2], ti.f32), ti.cast(P[3], ti.f32),
+                ti.cast(P[4], ti.f32), ti.cast(P[5], ti.f32), ti.cast(P[6], ti.f32), ti.cast(P[7], ti.f32))
 
     @ti.kernel
     def _kernel_eval_current(self, body: ti.template(), frame: ti.template(), rigid: ti.template(),
-                             n_vertices: ti.i32, w_d2b: ti.f64, c_b2d: ti.f32, c_kp: ti.f32, kp_min_conf: ti.f32,
-                             c_lim: ti.f32, c_small: ti.f32, c_shape: ti.f32, c_kpd: ti.f32, sigma: ti.f32,
-                             kp_sigma_px: ti.f64, kp_on: ti.f32, occlusion: ti.f32):
+                             n_vertices: ti.i32, sigma: ti.f32):
         """A stage's first evaluation in one launch (``_kernel_iterate``'s companion): the body
         at x_cur with its Jacobians, nearest vertices and its rows into the current buffer."""
-        n_pts, c_d2b, sc = self._func_fused_scalars(frame, w_d2b, sigma, kp_sigma_px, kp_on, occlusion)
+        n_pts, c_d2b, sc, c_b2d, c_kp, kp_min_conf, c_lim, c_small, c_shape, c_kpd = \
+            self._func_fused_scalars(frame, sigma)
         ti_pose_from_vector(body, self.x_cur, ti.static(not rigid))
         self.nearest.func_query(body.vertices, n_vertices, self.points, n_pts, self.knn_out.indices)
         self._func_rows(body, frame, self.knn_out.indices, n_pts, c_d2b, c_b2d, c_kp, kp_min_conf, c_lim, c_small,

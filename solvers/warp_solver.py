@@ -444,6 +444,12 @@ class WarpSolver:
         self.history_pairs = ti.field(ti.i32, shape=self.history_capacity)
         #: (2,) f64: λ_data, λ_reg of the solve (the history's total needs them).
         self._lambdas = ti.field(ti.f64, shape=2)
+        #: (10,) f64: the linearisation's options, written by ``_linearize`` only when they change
+        #: (a launch's scalar arguments cost the host µs each, every launch): λ_data, λ_reg,
+        #: robust σ (m), max distance (m), min normal dot, min confidence, only foreground (0/1),
+        #: rotation damping, PCG iterations, PCG tolerance² (the folded update's).
+        self.lin_params = ti.field(ti.f64, shape=10)
+        self._lin_params_host = None
         #: i32: steps applied in the current solve; add_block calls dropped over it.
         self.iterations = ti.field(ti.i32, shape=())
         self.dropped_blocks = ti.field(ti.i32, shape=())
@@ -632,30 +638,35 @@ class WarpSolver:
     # ------------------------------------------------------------------------ kernels
 
     @ti.kernel
-    def _kernel_linearize(self, frame: ti.template(), it: ti.i32, assemble: ti.i32, lam_data: ti.f32,
-                          lam_reg: ti.f32, sigma: ti.f32, max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32,
-                          only_fg: ti.i32, mu_rot: ti.f32, zero_blocks: ti.i32):
+    def _kernel_linearize(self, frame: ti.template(), it: ti.i32, assemble: ti.i32, zero_blocks: ti.i32):
         """Energies (and, with ``assemble``, JᵀWJ and −JᵀWr) at the current transforms; ``it`` is
         the history slot (0 starts a solve). ``zero_blocks``: first zero the matrix's stored
-        blocks, keeping its pattern (the matrix's ``zero_values`` folded into this launch)."""
-        self._func_linearize(frame, it, assemble, lam_data, lam_reg, sigma, max_dist, min_dot, c_min, only_fg,
-                             mu_rot, zero_blocks)
+        blocks, keeping its pattern (the matrix's ``zero_values`` folded into this launch).
+        The options come from ``lin_params``."""
+        self._func_linearize(frame, it, assemble, zero_blocks)
 
     @ti.kernel
-    def _kernel_update_linearize(self, n_pcg: ti.i32, tol2: ti.f64, close: ti.template(), frame: ti.template(),
-                                 it: ti.i32, assemble: ti.i32, lam_data: ti.f32, lam_reg: ti.f32, sigma: ti.f32,
-                                 max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
-                                 mu_rot: ti.f32, zero_blocks: ti.i32):
+    def _kernel_update_linearize(self, close: ti.template(), frame: ti.template(), it: ti.i32, assemble: ti.i32,
+                                 zero_blocks: ti.i32):
         """``_kernel_step_end`` (the step's update) then ``_kernel_linearize`` at the new
         transforms, in one launch: their tasks run in the same order as the two launches'."""
+        n_pcg = ti.cast(self.lin_params[8], ti.i32)
+        tol2 = self.lin_params[9]
         self._func_step_end(n_pcg, tol2, close)
-        self._func_linearize(frame, it, assemble, lam_data, lam_reg, sigma, max_dist, min_dot, c_min, only_fg,
-                             mu_rot, zero_blocks)
+        self._func_linearize(frame, it, assemble, zero_blocks)
 
     @ti.func
-    def _func_linearize(self, frame: ti.template(), it, assemble, lam_data, lam_reg, sigma, max_dist, min_dot,
-                        c_min, only_fg, mu_rot, zero_blocks):
+    def _func_linearize(self, frame: ti.template(), it, assemble, zero_blocks):
         """``_kernel_linearize``'s body (top-level statements and loops: the caller's tasks)."""
+        P = ti.static(self.lin_params)
+        lam_data = ti.cast(P[0], ti.f32)
+        lam_reg = ti.cast(P[1], ti.f32)
+        sigma = ti.cast(P[2], ti.f32)
+        max_dist = ti.cast(P[3], ti.f32)
+        min_dot = ti.cast(P[4], ti.f32)
+        c_min = ti.cast(P[5], ti.f32)
+        only_fg = ti.cast(P[6], ti.i32)
+        mu_rot = ti.cast(P[7], ti.f32)
         G = self.graph
         if it == 0:
             self.iterations[None] = 0
@@ -803,19 +814,23 @@ class WarpSolver:
 
     # ------------------------------------------------------------------------ host API
 
-    def _linearize_args(self, o: WarpSolverOptions, it: int, assemble: bool, zero_blocks: bool) -> tuple:
-        return (self.frame, int(it), int(bool(assemble)), float(o.lambda_data), float(o.lambda_reg),
-                float(o.robust_sigma), float(o.max_distance), float(o.min_normal_dot), float(o.min_confidence),
-                int(bool(o.only_foreground)), float(o.rotation_damping), int(bool(zero_blocks)))
+    def _sync_lin_params(self, o: WarpSolverOptions) -> None:
+        """``lin_params`` from the options (one launch, only when they changed)."""
+        params = (float(o.lambda_data), float(o.lambda_reg), float(o.robust_sigma), float(o.max_distance),
+                  float(o.min_normal_dot), float(o.min_confidence), float(bool(o.only_foreground)),
+                  float(o.rotation_damping), float(int(o.pcg_iterations)), float(o.pcg_tolerance) ** 2)
+        if params != self._lin_params_host:
+            self.lin_params.from_numpy(np.asarray(params, np.float64))
+            self._lin_params_host = params
 
     def _linearize(self, o: WarpSolverOptions, it: int, assemble: bool, zero_blocks: bool = False,
                    after_step: bool = False) -> None:
         """The linearisation at slot ``it``; ``after_step``: the pending step's update first, in
         the same launch (``_step(update=False)`` before)."""
-        args = self._linearize_args(o, it, assemble, zero_blocks)
+        self._sync_lin_params(o)
+        args = (self.frame, int(it), int(bool(assemble)), int(bool(zero_blocks)))
         if after_step:
-            self._kernel_update_linearize(int(o.pcg_iterations), float(o.pcg_tolerance) ** 2, self.pcg_block == 0,
-                                          *args)
+            self._kernel_update_linearize(self.pcg_block == 0, *args)
         else:
             self._kernel_linearize(*args)
 

@@ -543,7 +543,10 @@ def test_folded_updates_match_separate_launches(containers, hinge):
     assert np.allclose(e_f, e_s, rtol=1e-3) and abs(en_f - en_s) <= 1e-3 * en_s
     assert names_f.count("_kernel_update_linearize") == 3 and "_kernel_step_end" not in names_f
     assert names_s.count("_kernel_step_end") == 3 and "_kernel_update_linearize" not in names_s
-    assert len(names_s) - len(names_f) == 3
+    # the options' parameter field is written only when the options change: at most once, by
+    # the first of the two solves (same options)
+    assert "ext_arr_to_tensor" not in names_s
+    assert len(names_s) - len([k for k in names_f if k != "ext_arr_to_tensor"]) == 3
 
 
 @pytest.fixture(scope="module")
