@@ -39,6 +39,13 @@ kernel run back to back on the device, without Python in between):
   the iteration's;
 - operator with ``apply`` / ``diagonal_blocks`` only: 3 set-up (4 on a warm start: ``apply`` of
   x0) + 2 per iteration (``apply``, then the update kernel) + 1 finish;
+- ``block_threads`` > 0 (``BlockSparseMatrix``, cold start): the whole solve in one launch of
+  one device task, by the threads of one thread block (``_func_block_solve``: barriers and
+  shared-memory reductions instead of a task per phase; CUDA for more than one thread). It
+  compiles much faster than unrolled iterations, but one multiprocessor is latency-bound on the
+  product's gathers and atomics: on an H200 at ~900 block rows it took ~70 µs an iteration at
+  256 threads, slower than the two-task iterations unrolled into one launch
+  (``benchmarks/micro_pcg.py``, BENCHMARKS.md);
 - then one host read of a 4-entry result field (itself a copy launch).
 
 No host read happens between the set-up and the finish: the iteration loop in ``solve`` only

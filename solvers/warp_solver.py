@@ -74,7 +74,11 @@ CUDA, where each Python-side launch costs tens of microseconds and a top-level l
 a few; 12 on the CPU with the default 10 PCG iterations (unrolled copies cost compilation time
 there and buy nothing). After the loop: one more linearisation for the final energy (no
 assembly; with the last update folded in) and one kernel that re-warps the live surfels and
-nodes with the final transforms.
+nodes with the final transforms. With ``pcg_block`` (constructor, off by default) each step's
+whole PCG is instead one task of one thread block (``PCGSolver._func_block_solve``): fewer device
+tasks and a fraction of the unrolled iterations' compilation, but slower on a GPU at the sizes
+measured. The linearisation's options are read from ``lin_params`` (written when they change),
+not passed to each launch.
 The Python loop only launches kernels; the one host read is the report at the end. (PCG is
 driven through ``PCGSolver``'s fused kernels rather than ``PCGSolver.solve``, which ends with a
 host read of its result.) Surfel and node counts are read on the device.
