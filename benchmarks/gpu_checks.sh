@@ -51,21 +51,33 @@ generate('$SEQ', SynthOptions(frames=40, width=640, height=480, motion='wave'), 
 # PCG_UNROLL=1 bash benchmarks/gpu_checks.sh: PCG one iteration per launch in the benchmarks (the
 # unrolled kernel's ~100 s compile saved; GN + PCG is then ~2x slower), else the defaults.
 [ -n "${PCG_UNROLL:-}" ] && export TIFUSION_PCG_UNROLL=$PCG_UNROLL
-if want bench; then
-step "full system (the body tracked), PCG unroll ${TIFUSION_PCG_UNROLL:-default (unrolled: its compile takes ~100 s)}"
-timeout $(lim 240) python3 benchmarks/bench_pipeline.py --arch cuda \
-  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline.json" > "$OUT/bench_pipeline.txt" 2>&1
-grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
-fi
-
 # BASE_SITE=DIR: a site folder with another build of the package installed (e.g. the previous
 # commit's: git archive COMMIT | tar -x -C base, then pip install --no-deps --target DIR base),
-# benchmarked by this tree's bench_pipeline.py in the same call: the baseline of the changes
-if [ -n "${BASE_SITE:-}" ] && want baseline; then
-step "the same with the baseline build in $BASE_SITE"
-PYTHONPATH="$BASE_SITE:${PYTHONPATH:-}" timeout $(lim 150) python3 -P benchmarks/bench_pipeline.py --arch cuda \
-  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_baseline.json" > "$OUT/bench_pipeline_baseline.txt" 2>&1
+# benchmarked by this tree's bench_pipeline.py in the same call, side by side: both runs compile
+# at once (a cold second frame alone takes 2-2.5 minutes on an H200), then wait for each other
+# (--lock-peers 2) and time their frames one at a time (--lock), so neither is timed while the
+# other compiles. Each gets its own kernel cache.
+if want bench; then
+step "full system (the body tracked), PCG unroll ${TIFUSION_PCG_UNROLL:-default (unrolled: its compile takes ~100 s)}${BASE_SITE:+, beside the baseline in $BASE_SITE}"
+PEERS=1; [ -n "${BASE_SITE:-}" ] && want baseline && PEERS=2
+LOCK="$OUT/bench.lock"; rm -f "$LOCK" "$LOCK.ready"
+L=$(lim 360)
+timeout $L python3 benchmarks/bench_pipeline.py --arch cuda --seq "$SEQ" --frames 40 --lock "$LOCK" \
+  --lock-peers $PEERS --json "$OUT/bench_pipeline.json" > "$OUT/bench_pipeline.txt" 2>&1 &
+P1=$!
+if [ $PEERS = 2 ]; then
+TI_OFFLINE_CACHE_FILE_PATH=/tmp/tifusion_base_cache PYTHONPATH="$BASE_SITE:${PYTHONPATH:-}" timeout $L \
+  python3 -P benchmarks/bench_pipeline.py --arch cuda --seq "$SEQ" --frames 40 --lock "$LOCK" --lock-peers 2 \
+  --json "$OUT/bench_pipeline_baseline.json" > "$OUT/bench_pipeline_baseline.txt" 2>&1 &
+P2=$!
+fi
+wait $P1
+grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
+if [ $PEERS = 2 ]; then
+wait $P2
+step "the baseline build in $BASE_SITE"
 grep -v -E "$F" "$OUT/bench_pipeline_baseline.txt" | tail -16
+fi
 fi
 
 if want unfused; then
