@@ -17,6 +17,7 @@ weights as a padded per-vertex list of S (joint, weight) pairs, feature-major (S
 
 import numpy as np
 import taichi as ti
+from .oriented import data_oriented
 
 F32 = ti.f32
 
@@ -50,7 +51,7 @@ def _vertex_faces(faces, n):
     return ptr, fid[order].astype(np.int32)
 
 
-@ti.data_oriented
+@data_oriented
 class BodyModelFields:
     """The fields of one SMPL-format body: static model data, pose state, outputs and Jacobians.
 

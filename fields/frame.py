@@ -23,6 +23,7 @@ This is the device-side frame; ``tifusion.io.frames.Frame`` is the numpy record 
 
 import numpy as np
 import taichi as ti
+from .oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
 # Levels of ``Frame.valid`` (u8): what a pixel can be used for after preprocessing.
@@ -65,7 +66,7 @@ def _func_sanitised_depth(z):
     return out
 
 
-@ti.data_oriented
+@data_oriented
 class Frame:
     """The fields of one depth frame of H × W pixels (see the module docstring for conventions).
 

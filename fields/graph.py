@@ -24,6 +24,7 @@ wants; the voxel grid is indexed per voxel, which is what one-candidate-per-voxe
 
 import numpy as np
 import taichi as ti
+from .oriented import data_oriented
 
 from . import sparse
 from .alloc import ti_reserve_row
@@ -50,7 +51,7 @@ VOXEL_ACCEPTED = 1
 VOXEL_REJECTED = 2
 
 
-@ti.data_oriented
+@data_oriented
 class DeformationGraph:
     """Graph nodes (dense SoA, 0-D count), r_node, and the sparse voxel grid of the node sampler.
 

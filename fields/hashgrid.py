@@ -10,6 +10,7 @@ import logging
 
 import numpy as np
 import taichi as ti
+from .oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
 from . import sparse
@@ -81,7 +82,7 @@ def _func_order_key_inverse(k):
     return v
 
 
-@ti.data_oriented
+@data_oriented
 class PointHashGrid:
     """Points binned into the cubic cells of a uniform grid, each cell a contiguous index range.
 

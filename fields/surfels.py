@@ -29,6 +29,7 @@ have been read yet.
 
 import numpy as np
 import taichi as ti
+from .oriented import data_oriented
 
 from .alloc import ti_reserve_row
 from taichi.lang import impl as _ti_impl
@@ -119,7 +120,7 @@ _ND1I = ti.types.ndarray(dtype=ti.i32, ndim=1)
 _ND1U = ti.types.ndarray(dtype=ti.u32, ndim=1)
 
 
-@ti.data_oriented
+@data_oriented
 class Surfels:
     """The surfel model: reference and live records on one index, dense SoA, a 0-D live count.
 

@@ -75,6 +75,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
 from tifusion.fields.graph import NODE_NEIGHBOURS
@@ -317,7 +318,7 @@ _ND2F = ti.types.ndarray(dtype=ti.f32, ndim=2)
 _ND3F = ti.types.ndarray(dtype=ti.f32, ndim=3)
 
 
-@ti.data_oriented
+@data_oriented
 class BodyBinder:
     """Binds a ``Surfels`` container and the builder's ``DeformationGraph`` to a body.
 

@@ -77,6 +77,7 @@ import os
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 from scipy.spatial.transform import Rotation
 
 from tifusion.fields.frame import PIXEL_SURFEL
@@ -384,7 +385,7 @@ def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
 _FUSED_PARAMS = 11
 
 
-@ti.data_oriented
+@data_oriented
 class BodyFitter:
     """Fits an ``SMPLModel`` to preprocessed frames of H × W pixels (see the module docstring).
 

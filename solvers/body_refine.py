@@ -59,6 +59,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 
 from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
                              ti_lane_partial_sums, ti_masked_cholesky_solve)
@@ -193,7 +194,7 @@ class BodyRefineResult:
     pairs_initial: int
 
 
-@ti.data_oriented
+@data_oriented
 class BodyRefiner:
     """Refines β, θ (and t) of a body against the live surfels (see the module docstring).
 

@@ -110,6 +110,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 
 from tifusion.fields.frame import PIXEL_SURFEL
 from tifusion.fields.surfels import ti_pack_rgb8, ti_unpack_rgb8
@@ -401,7 +402,7 @@ def _func_weights(x, ids, node_pos: ti.template(), inv_two_r2):
 # ---------------------------------------------------------------------------- the fuser
 
 
-@ti.data_oriented
+@data_oriented
 class SurfelFuser:
     """Fusion of one depth frame into the live surfels (see the module docstring).
 

@@ -48,6 +48,7 @@ import logging
 import math
 
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 
 from tifusion.fields.graph import (DQ_IDENTITY, NODE_NEIGHBOURS, VOXEL_ACCEPTED, VOXEL_REJECTED,
                                    VOXEL_UNDECIDED)
@@ -125,7 +126,7 @@ class GraphBuildOptions:
         return max(math.sqrt(3.0) * self.voxel_factor + self.spacing_factor, self.coverage_factor)
 
 
-@ti.data_oriented
+@data_oriented
 class IdentityNodeInit:
     """The default ``node_init`` hook: every new node starts at the identity transform."""
 
@@ -293,7 +294,7 @@ def ti_grid_nearest_k(grid: ti.template(), q, self_index, max_d2, K: ti.template
 # ---------------------------------------------------------------------------- the builder
 
 
-@ti.data_oriented
+@data_oriented
 class GraphBuilder:
     """Samples, grows and connects a ``DeformationGraph`` from a ``Surfels`` container.
 

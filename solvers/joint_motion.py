@@ -51,6 +51,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 
 from tifusion.fields.graph import NODE_NEIGHBOURS
 
@@ -147,7 +148,7 @@ def np_huber_edge_weight(d2, delta):
     return np.where(d2 <= delta, 1.0, delta / np.maximum(d2, 1e-30))
 
 
-@ti.data_oriented
+@data_oriented
 class BodyCoupling:
     """The body unknowns of the joint solve, attached to a ``WarpSolver`` (module docstring).
 

@@ -33,6 +33,7 @@ import weakref
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
 from tifusion.fields.hashgrid import PointHashGrid
@@ -91,7 +92,7 @@ class KNNOptions:
         return self
 
 
-@ti.data_oriented
+@data_oriented
 class KNNOutputs:
     """Per-query KNN results, dense (capacity,) arrays, SoA; rows are query indices.
 
@@ -273,7 +274,7 @@ def np_offset_table(max_rings: int):
     return d.astype(np.int32), lb.astype(np.float32), ring.astype(np.int32), ring_end
 
 
-@ti.data_oriented
+@data_oriented
 class BodyKNN:
     """The 4 nearest body vertices of surfels, on a ``PointHashGrid`` rebuilt per frame.
 
@@ -643,7 +644,7 @@ NEAREST_CHUNK = 128
 _KEY_NONE = (1 << 63) - 1
 
 
-@ti.data_oriented
+@data_oriented
 class NearestPoint:
     """The exact nearest point of a small point set (the body's vertices, ≤ a few 10⁴) to each of
     up to ``query_capacity`` queries, by an exhaustive scan — no grid to build.

@@ -59,6 +59,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
 # Cholesky pivots of a diagonal block at or below PIVOT_REL · max_k |D_kk| count as singular: the
@@ -339,7 +340,7 @@ def _func_hash(key, mask):
 # ---------------------------------------------------------------------------- the matrix
 
 
-@ti.data_oriented
+@data_oriented
 class BlockSparseMatrix:
     """A symmetric matrix of B×B blocks: the upper triangle and diagonal as (row, col, block) pairs.
 
@@ -754,7 +755,7 @@ class PCGResult:
     breakdown: bool          # stopped on pᵀ(A + λI)p ≤ 0: the operator is not SPD on p
 
 
-@ti.data_oriented
+@data_oriented
 class PCGSolver:
     """Block-Jacobi preconditioned conjugate gradients on the device, for any linear operator.
 

@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 
 from tifusion.fields.frame import PIXEL_EMPTY, PIXEL_SURFEL
 
@@ -97,7 +98,7 @@ def _func_hash(x):
     return h
 
 
-@ti.data_oriented
+@data_oriented
 class PersonSegmenter:
     """Scratch and kernels of the mask-free person segmentation for H × W frames (see module doc)."""
 

@@ -67,6 +67,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
 from .correspondence import MIN_DEPTH, ti_projective_partner  # noqa: F401  (MIN_DEPTH re-exported)
@@ -368,7 +369,7 @@ def _func_robust_weight(r, scale, robust: ti.template()):
 # ---------------------------------------------------------------------------- the solver
 
 
-@ti.data_oriented
+@data_oriented
 class RigidICP:
     """Rigid projective point-to-plane ICP on the device (see the module docstring).
 

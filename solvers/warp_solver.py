@@ -102,6 +102,7 @@ import os
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
 from .correspondence import MIN_DEPTH, ti_projective_partner  # noqa: F401  (MIN_DEPTH re-exported)
@@ -327,7 +328,7 @@ def _func_reg_jacobians(pi, pj):
 # ---------------------------------------------------------------------------- the solver
 
 
-@ti.data_oriented
+@data_oriented
 class WarpSolver:
     """Gauss–Newton solve of the node transforms of ``graph`` against ``frame`` (module docstring).
 

@@ -57,6 +57,7 @@ from typing import Sequence
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
 from .runtime import require_init
@@ -449,7 +450,7 @@ def _buffer_to_image(buf: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.rint(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8))
 
 
-@ti.data_oriented
+@data_oriented
 class OfflineRenderer:
     """One hidden GGUI window of ``width`` x ``height`` pixels and the fields that feed it.
 

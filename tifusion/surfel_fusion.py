@@ -33,6 +33,7 @@ import logging
 import time
 
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 
 from .config import Config
 from .solvers.dualquat import ti_dq_blend4, ti_dq_from_rt, ti_dq_identity, ti_dq_mul, ti_dq_normalize
@@ -97,7 +98,7 @@ def state_mismatch(state: dict, config=None, intrinsics=None) -> str:
     return ""
 
 
-@ti.data_oriented
+@data_oriented
 class BlendedNodeInit:
     """Node-initialisation hook for graph growth: a new node at reference position g takes the
     dual-quaternion blend of the 4 nearest existing nodes (Gaussian weights, r_node), as
@@ -158,7 +159,7 @@ class BlendedNodeInit:
         return out
 
 
-@ti.data_oriented
+@data_oriented
 class _Reinit:
     """Reinitialisation pass: keep the surfels observed at frame t, make live the new reference."""
 
@@ -179,7 +180,7 @@ class _Reinit:
 _PACK_REPORT = 6          # then the solver's report (its length), then the fusion counters
 
 
-@ti.data_oriented
+@data_oriented
 class _Counts:
     """The per-frame counts packed into one small field, so reading them is one host read."""
 
@@ -207,7 +208,7 @@ class _Counts:
             out[_PACK_REPORT + report.shape[0] + k] = ti.cast(stats[k], ti.f64)
 
 
-@ti.data_oriented
+@data_oriented
 class _RigidFold:
     """Left-multiplies every node transform by the rigid ICP transform, then re-warps the live
     surfels and nodes (one launch)."""

@@ -43,6 +43,7 @@ from dataclasses import dataclass, fields as dc_fields
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 
 from ..runtime import require_init
 
@@ -277,7 +278,7 @@ class NoiseOptions:
 
 
 # ---- the noise pass ---------------------------------------------------------------------------
-@ti.data_oriented
+@data_oriented
 class DepthNoise:
     """Applies the depth-noise model to (H, W) depth + normal fields; owns the noisy depth.
 

@@ -44,6 +44,7 @@ from typing import Sequence
 
 import numpy as np
 import taichi as ti
+from tifusion.fields.oriented import data_oriented
 
 from ..runtime import require_init
 
@@ -123,7 +124,7 @@ def _func_ray_triangle(d, p0, p1, p2):
     return t, b1, b2
 
 
-@ti.data_oriented
+@data_oriented
 class DepthRasterizer:
     """Renders a triangle mesh plus up to ``max_planes`` analytic rectangles into (H, W) images.
 
