@@ -128,6 +128,18 @@ def _next_pow2(n: int) -> int:
 BLOCK_THREADS = 512
 
 
+#: Static shared memory a CUDA thread block may take (bytes).
+BLOCK_SHARED_LIMIT = 48 * 1024
+
+
+def block_solve_shared_bytes(threads: int, dtype) -> int:
+    """Shared memory of ``_func_block_solve`` at ``threads`` threads: its three reductions take
+    three (threads,) arrays each, of the solver's dtype (0 for one thread: no shared memory)."""
+    if threads <= 1:
+        return 0
+    return 9 * int(threads) * (8 if dtype == ti.f64 else 4)
+
+
 def block_solve_available() -> bool:
     """True where ``PCGSolver._func_block_solve`` runs with more than one thread (CUDA)."""
     return _ti_impl.current_cfg().arch == ti.cuda
@@ -1500,6 +1512,10 @@ class PCGSolver:
         if bt:
             if bt & (bt - 1) or not 1 <= bt <= 1024:
                 raise ValueError(f"PCGSolver.solve: block_threads must be a power of two in [1, 1024], not {bt}")
+            shared = block_solve_shared_bytes(bt, self.dtype)
+            if shared > BLOCK_SHARED_LIMIT:
+                raise ValueError(f"PCGSolver.solve: block_threads = {bt} needs {shared} B of shared memory in "
+                                 f"{'f64' if self.dtype == ti.f64 else 'f32'} (limit {BLOCK_SHARED_LIMIT} B)")
             if bt > 1 and not block_solve_available():
                 raise ValueError("PCGSolver.solve: block_threads > 1 needs the CUDA backend")
             if warm_start or not hasattr(op, "pair_row"):

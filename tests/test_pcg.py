@@ -776,6 +776,9 @@ def test_one_block_solve_matches_classic_iterates(rig, rng_seed):
 def test_one_block_solve_arguments(rig64):
     with pytest.raises(ValueError, match="power of two"):
         rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], block_threads=3)
+    with pytest.raises(ValueError, match="shared memory"):
+        rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], block_threads=1024)   # 72 KiB in f64
+    assert pcg.block_solve_shared_bytes(1024, ti.f32) <= pcg.BLOCK_SHARED_LIMIT     # the warp solver's f32
     with pytest.raises(ValueError, match="cold start"):
         rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], warm_start=True, block_threads=1)
     if not pcg.block_solve_available():
