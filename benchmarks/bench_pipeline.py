@@ -75,6 +75,8 @@ def main(argv=None):
                          "timed while another still compiles")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if args.frames <= args.warmup:
+        ap.error(f"--frames ({args.frames}) must exceed --warmup ({args.warmup}): no frame would be timed")
 
     import taichi as ti
 
@@ -119,6 +121,7 @@ def main(argv=None):
     waits = []          # unsynced frames: ms the host spent blocked in reads and syncs
     peak = 0.0
     prof = None
+    lock_file = None            # --lock: held from the end of the warm-up to the end of the run
     if args.cprofile:
         import cProfile
 
@@ -175,7 +178,7 @@ def main(argv=None):
             if m is not None:
                 peak = max(peak, m)
     elapsed = time.perf_counter() - t_all
-    if args.lock and args.frames > args.warmup:
+    if lock_file is not None:
         lock_file.close()
     if prof is not None:
         prof.disable()

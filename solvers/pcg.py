@@ -981,6 +981,22 @@ class PCGSolver:
                 self.scalars[0, _S_PP] += self.p[i].dot(self.p[i])
 
     @ti.func
+    def _func_start_row(self, i, lam_):
+        """Row i of a cold start (r = b already in ``r``, A_ii in ``diag``): M⁻¹ = (A_ii + λI)⁻¹,
+        z = p = M⁻¹r, Ap = 0; returns rᵀz, rᵀr and zᵀz of the row (``dtype``)."""
+        D = self.diag[i]
+        for k in ti.static(range(self.block_size)):
+            D[k, k] += lam_
+        Minv = ti_spd_block_inverse(D)
+        self.Minv[i] = Minv
+        r = self.r[i]
+        z = Minv @ r
+        self.z[i] = z
+        self.p[i] = z
+        self.Ap[i] = ti.Vector.zero(self.dtype, self.block_size)
+        return r.dot(z), r.dot(r), z.dot(z)
+
+    @ti.func
     def _func_begin_cold_lean(self, op: ti.template(), b: ti.template(), lam, tol2):
         """The cold-start set-up of the lean iteration (``_func_load`` with x0 = 0, the diagonal
         blocks, ``_func_start`` and ``_func_start_lean``) in five device tasks instead of
@@ -1012,20 +1028,10 @@ class PCGSolver:
         op.diagonal_pairs_func(self.diag)
         for i in range(self.capacity_rows):
             if i < self.n[None]:
-                lam_ = ti.cast(lam, self.dtype)
-                D = self.diag[i]
-                for k in ti.static(range(self.block_size)):
-                    D[k, k] += lam_
-                Minv = ti_spd_block_inverse(D)
-                self.Minv[i] = Minv
-                r = self.r[i]
-                z = Minv @ r
-                self.z[i] = z
-                self.p[i] = z
-                self.Ap[i] = ti.Vector.zero(self.dtype, self.block_size)
-                self.rz[None] += r.dot(z)
-                self.rr[None] += r.dot(r)
-                self.scalars[0, _S_PP] += z.dot(z)
+                rz, rr, zz = self._func_start_row(i, ti.cast(lam, self.dtype))
+                self.rz[None] += rz
+                self.rr[None] += rr
+                self.scalars[0, _S_PP] += zz
         self.iterations[None] = 0
         self.converged[None] = 0
         self.active[None] = 1
@@ -1297,18 +1303,9 @@ class PCGSolver:
         rr_part = ti.cast(0.0, self.dtype)
         i = t
         while i < n:
-            D = self.diag[i]
-            for k in ti.static(range(B)):
-                D[k, k] += lam_
-            Minv = ti_spd_block_inverse(D)
-            self.Minv[i] = Minv
-            r = self.r[i]
-            z = Minv @ r
-            self.z[i] = z
-            self.p[i] = z
-            self.Ap[i] = ti.Vector.zero(self.dtype, B)
-            rz_part += r.dot(z)
-            rr_part += r.dot(r)
+            rz, rr, _zz = self._func_start_row(i, lam_)
+            rz_part += rz
+            rr_part += rr
             i += BD
         bb, rz, rr = _block_sum3(t, BD, self.dtype, bb_part, rz_part, rr_part)
         active = 1
