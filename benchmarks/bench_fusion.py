@@ -52,6 +52,16 @@ class LaunchCounter:
 
         kernel_impl.Kernel.__call__ = counted_call
 
+        def observed(kernel):             # a fast launch (tifusion.fields.oriented)
+            if counter.on:
+                counter.launches += 1
+
+        try:
+            from tifusion.fields.oriented import LAUNCH_OBSERVERS
+        except ImportError:               # an older build of the package (a baseline)
+            LAUNCH_OBSERVERS = []
+        LAUNCH_OBSERVERS.append(observed)
+
         def timed(orig, is_read):
             def wrapper(*a, **k):
                 if not counter.on:

@@ -5,7 +5,9 @@
 Kernels of N trivial tasks (N top-level loops of 256 threads over a dense field; N = 1, 4, 16,
 64), a kernel with a serial task between loops, a kernel with scalar arguments, and a struct-for
 over a pointer → bitmasked field with deactivation (its list-generation and garbage-collection
-tasks). Each is launched ``--repeats`` times back to back: the host's time a launch (no sync:
+tasks); then the one-task kernels as methods of a data-oriented class, under Taichi's
+``ti.data_oriented`` and under the package's ``data_oriented`` with its fast launches
+(``tifusion.fields.oriented``). Each is launched ``--repeats`` times back to back: the host's time a launch (no sync:
 enqueueing only; the queue drains as fast as the device runs these tiny tasks) and the wall time
 a launch with the sync at the end. A table of medians over ``--rounds`` rounds, microseconds.
 """
@@ -61,6 +63,29 @@ def main(argv=None):
     kernels.append(("8 loops + 8 serial tasks", make(8, serial=True), 16))
     kernels.append(("1 task, 4 scalar arguments", lambda: with_args(1.0, 2.0, 3, 4), 1))
     kernels.append(("sparse deactivate + fill (listgen, gc)", sparse_clear_fill, None))
+
+    from tifusion.fields.oriented import data_oriented
+
+    def methods(decorator):
+        class Owner:
+            def __init__(self):
+                self.a = ti.field(ti.f32, shape=n_threads)
+
+            @ti.kernel
+            def one(self):
+                for i in range(n_threads):
+                    self.a[i] += 1.0
+
+            @ti.kernel
+            def four(self, x: ti.f32, y: ti.f32, z: ti.i32, w: ti.i32):
+                for i in range(n_threads):
+                    self.a[i] += x * y + ti.cast(z + w, ti.f32)
+        return decorator(Owner)()
+
+    for label, deco in (("ti.data_oriented", ti.data_oriented), ("package data_oriented, fast launch", data_oriented)):
+        o = methods(deco)
+        kernels.append((f"method, 1 task ({label})", o.one, 1))
+        kernels.append((f"method, 1 task, 4 scalar arguments ({label})", lambda o=o: o.four(1.0, 2.0, 3, 4), 1))
     for _, k, _ in kernels:           # compile
         k()
     ti.sync()

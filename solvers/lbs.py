@@ -22,6 +22,8 @@ and ∂P_k/∂β_b follows the chain like P_k does. ∂v/∂trans = I₃ for eve
 
 import taichi as ti
 
+from tifusion.fields.oriented import fast_kernel
+
 from .geometry import ti_rodrigues, ti_skew, ti_so3_left_jacobian
 
 
@@ -163,11 +165,13 @@ def _func_lbs_jacobian(body: ti.template()):
             body.jac_betas[b, i] = acc
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_lbs(body: ti.template()):
     _func_lbs(body)
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_lbs_jacobian(body: ti.template()):
     _func_lbs_jacobian(body)
@@ -196,6 +200,7 @@ def _func_params_from_vector(body: ti.template(), x: ti.template()):
             body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_params_from_vector(body: ti.template(), x: ti.template()):
     _func_params_from_vector(body, x)
@@ -211,6 +216,7 @@ def ti_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.temp
         _func_lbs_jacobian(body)
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.template()):
     ti_pose_from_vector(body, x, jacobian)

@@ -65,6 +65,7 @@ import numpy as np
 import taichi as ti
 
 from tifusion.fields.frame import PIXEL_EMPTY, PIXEL_SURFEL, PIXEL_VERTEX, Frame
+from tifusion.fields.oriented import fast_kernel
 
 # Largest window radii accepted (pixels): beyond these the per-pixel loops stop being cheap.
 MAX_BILATERAL_RADIUS = 15
@@ -352,6 +353,7 @@ def _func_best_label(key):
 _COUNT_CHUNK = 64
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_preprocess(frame: ti.template(), border: ti.i32, depth_near: ti.f32, depth_far: ti.f32,
                        bl_radius: ti.i32, bl_space: ti.f32, bl_range: ti.f32,

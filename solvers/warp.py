@@ -48,6 +48,8 @@ import math
 import numpy as np
 import taichi as ti
 
+from tifusion.fields.oriented import fast_kernel
+
 from .dualquat import (ti_dq_blend4, ti_dq_conj, ti_dq_identity, ti_dq_transform_normal,
                        ti_dq_transform_point, np_dq_blend, np_dq_conj, np_dq_transform_normal,
                        np_dq_transform_point)
@@ -135,6 +137,7 @@ def _func_weights(x, idx, node_position: ti.template(), inv_two_r2):
 # ---------------------------------------------------------------------------- kernels
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_warp_surfels(start: ti.i32, count: ti.i32, ref_position: ti.template(), ref_normal: ti.template(),
                          node_index: ti.template(), node_weight: ti.template(), node_dq: ti.template(),
@@ -147,6 +150,7 @@ def _kernel_warp_surfels(start: ti.i32, count: ti.i32, ref_position: ti.template
             _func_store(live_normal, ref_normal, i, ti_dq_transform_normal(q, _func_xyz(ref_normal[i])))
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_warp_counted(ref_position: ti.template(), ref_normal: ti.template(), node_index: ti.template(),
                          node_weight: ti.template(), node_dq: ti.template(), live_position: ti.template(),
@@ -174,6 +178,7 @@ def ti_warp_counted(ref_position: ti.template(), ref_normal: ti.template(), node
                         ti_dq_transform_point(node_dq[k], _func_xyz(node_position[k])))
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_node_weights(start: ti.i32, count: ti.i32, points: ti.template(), node_index: ti.template(),
                          node_position: ti.template(), inv_two_r2: ti.f32, node_weight: ti.template()):
@@ -183,6 +188,7 @@ def _kernel_node_weights(start: ti.i32, count: ti.i32, points: ti.template(), no
             node_weight[i] = _func_weights(_func_xyz(points[i]), node_index[i], node_position, inv_two_r2)
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_warp_nodes(start: ti.i32, count: ti.i32, node_position: ti.template(), node_dq: ti.template(),
                        node_live_position: ti.template()):
@@ -193,6 +199,7 @@ def _kernel_warp_nodes(start: ti.i32, count: ti.i32, node_position: ti.template(
                         ti_dq_transform_point(node_dq[k], _func_xyz(node_position[k])))
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_inverse_warp(start: ti.i32, count: ti.i32, live_position: ti.template(), live_normal: ti.template(),
                          node_index: ti.template(), node_weight: ti.template(), node_dq: ti.template(),
@@ -205,6 +212,7 @@ def _kernel_inverse_warp(start: ti.i32, count: ti.i32, live_position: ti.templat
             _func_store(ref_normal, live_normal, i, ti_dq_transform_normal(qi, _func_xyz(live_normal[i])))
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_inverse_warp_live_weights(start: ti.i32, count: ti.i32, live_position: ti.template(),
                                       live_normal: ti.template(), node_index: ti.template(),
@@ -248,6 +256,7 @@ def warp_counted(ref_position, ref_normal, node_index, node_weight, node_dq, liv
                          surfel_count, node_position, node_live_position, node_count)
 
 
+@fast_kernel
 @ti.kernel
 def _kernel_warp_nodes_counted(node_position: ti.template(), node_dq: ti.template(),
                                node_live_position: ti.template(), node_count: ti.template()):

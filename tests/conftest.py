@@ -40,6 +40,8 @@ def launched_kernels():
     fills as they run): what a test of a launch count reads."""
     from taichi.lang import kernel_impl
 
+    from tifusion.fields.oriented import LAUNCH_OBSERVERS
+
     call = kernel_impl.Kernel.__call__
     names = []
 
@@ -47,11 +49,16 @@ def launched_kernels():
         names.append(kself.func.__name__)
         return call(kself, *a, **k)
 
+    def observed(kernel):                 # a fast launch (tifusion.fields.oriented)
+        names.append(kernel.func.__name__)
+
     kernel_impl.Kernel.__call__ = counted
+    LAUNCH_OBSERVERS.append(observed)
     try:
         yield names
     finally:
         kernel_impl.Kernel.__call__ = call
+        LAUNCH_OBSERVERS.remove(observed)
 
 
 def pytest_addoption(parser):

@@ -18,6 +18,7 @@ from taichi.lang.field import ScalarField
 from taichi.lang.matrix import MatrixField
 
 from conftest import TOL_F32, TOL_F64
+from tifusion.fields import oriented
 from tifusion.solvers import pcg
 from tifusion.solvers.pcg import BlockSparseMatrix, PCGOptions, PCGSolver
 
@@ -615,6 +616,12 @@ class _Counter:
             return kernel_call(kself, *args, **kwargs)
 
         monkeypatch.setattr(ti_kernel_impl.Kernel, "__call__", counted_call)
+
+        def observed(kernel):             # a fast launch (tifusion.fields.oriented)
+            if self.on:
+                self.launches += 1
+
+        monkeypatch.setattr(oriented, "LAUNCH_OBSERVERS", oriented.LAUNCH_OBSERVERS + [observed])
         for cls in (ScalarField, MatrixField):
             for name in ("__getitem__", "to_numpy"):
                 orig = getattr(cls, name)
