@@ -29,9 +29,11 @@ import numpy as np
 
 
 class LaunchCounter:
-    """Counts Taichi kernel launches and field host reads while ``on``, and the seconds the host
+    """Counts Taichi kernel launches and field host reads while ``on``, the seconds the host
     spent blocked in those reads and in ``ti.sync`` (``wait_s``: the device's backlog at each
-    wait; the rest of a frame's wall time is the host's own work, launches included)."""
+    wait; the rest of a frame's wall time is the host's own work, launches included), and the
+    seconds it spent inside the launch calls (``launch_s``: argument handling and the enqueueing
+    of each task; the rest of its own work is the package's Python and numpy)."""
 
     def __init__(self):
         import taichi
@@ -40,27 +42,41 @@ class LaunchCounter:
         from taichi.lang.field import ScalarField
 
         self.launches = self.reads = 0
-        self.wait_s = 0.0
+        self.wait_s = self.launch_s = 0.0
         self.on = False
         call = kernel_impl.Kernel.__call__
         counter = self
+        clock = time.perf_counter
 
         def counted_call(kself, *a, **k):
-            if counter.on:
-                counter.launches += 1
-            return call(kself, *a, **k)
+            if not counter.on:
+                return call(kself, *a, **k)
+            counter.launches += 1
+            t0 = clock()
+            try:
+                return call(kself, *a, **k)
+            finally:
+                counter.launch_s += clock() - t0
 
         kernel_impl.Kernel.__call__ = counted_call
-
-        def observed(kernel):             # a fast launch (tifusion.fields.oriented)
-            if counter.on:
-                counter.launches += 1
-
         try:
-            from tifusion.fields.oriented import LAUNCH_OBSERVERS
+            from tifusion.fields.oriented import FastKernel
         except ImportError:               # an older build of the package (a baseline)
-            LAUNCH_OBSERVERS = []
-        LAUNCH_OBSERVERS.append(observed)
+            FastKernel = None
+        if FastKernel is not None:        # fast launches do not pass through Kernel.__call__
+            fast_launch = FastKernel._launch
+
+            def timed_launch(fself, launch, args):
+                if not counter.on:
+                    return fast_launch(fself, launch, args)
+                counter.launches += 1
+                t0 = clock()
+                try:
+                    return fast_launch(fself, launch, args)
+                finally:
+                    counter.launch_s += clock() - t0
+
+            FastKernel._launch = timed_launch
 
         def timed(orig, is_read):
             def wrapper(*a, **k):

@@ -119,6 +119,7 @@ def main(argv=None):
     counter = LaunchCounter()
     synced, plain, launches, reads, first = [], [], [], [], None
     waits = []          # unsynced frames: ms the host spent blocked in reads and syncs
+    in_launches = []    # unsynced frames: ms the host spent inside kernel launch calls
     peak = 0.0
     prof = None
     lock_file = None            # --lock: held from the end of the warm-up to the end of the run
@@ -152,7 +153,7 @@ def main(argv=None):
         unsynced = i % 2 == 1
         rec.engine.profile = not unsynced
         counter.launches = counter.reads = 0
-        counter.wait_s = 0.0
+        counter.wait_s = counter.launch_s = 0.0
         counter.on = True
         t0 = time.perf_counter()
         info = rec.process(fr)
@@ -173,6 +174,7 @@ def main(argv=None):
             reads.append(counter.reads)
             if unsynced:
                 waits.append(1e3 * counter.wait_s)
+                in_launches.append(1e3 * counter.launch_s)
         if i % 25 == 0 and arch == "cuda":
             m = gpu_memory_mb()
             if m is not None:
@@ -209,6 +211,9 @@ def main(argv=None):
         w = statistics.median(waits)
         print(f"unsynced frames: the host blocked {w:.2f} ms a frame in its reads and syncs (the device's "
               f"backlog there), busy {frame_ms - w:.2f} ms (its own work, launches included)")
+        ln = statistics.median(in_launches)
+        print(f"  of which inside the {statistics.median(launches):.0f} kernel launch calls {ln:.2f} ms (arguments, "
+              f"each task's enqueueing), the rest {frame_ms - w - ln:.2f} ms (the package's Python and numpy)")
     print(f"surfels {last.get('surfels')}, nodes {last.get('nodes')}; body status counts {status}")
     if peak:
         print(f"peak GPU memory of the process (nvidia-smi) {peak:.0f} MiB")
@@ -232,7 +237,8 @@ def main(argv=None):
                "body_mode": args.body_mode, "body_nearest": args.body_nearest, "overrides": args.set, "median_ms": med, "frame_ms_unsynced": frame_ms,
                "launches_per_frame": statistics.median(launches), "reads_per_frame": statistics.median(reads),
                "first_frame_s": first / 1e3,
-               "host_blocked_ms_unsynced": statistics.median(waits) if waits else None, "peak_gpu_mib": peak or None, "status_counts": status,
+               "host_blocked_ms_unsynced": statistics.median(waits) if waits else None,
+               "host_in_launches_ms_unsynced": statistics.median(in_launches) if in_launches else None, "peak_gpu_mib": peak or None, "status_counts": status,
                "surfels": last.get("surfels"), "nodes": last.get("nodes"),
                "per_frame": [{k: v for k, v in r.items() if isinstance(v, (int, float))} for r in synced + plain]}
         pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
