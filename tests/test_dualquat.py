@@ -446,7 +446,10 @@ def test_counted_warps_match_numpy_and_stop_at_the_counts(rig, random_graph):
     rig["node_live"].from_numpy(node_sentinel)
     wp.warp_nodes_counted(rig["node_pos"], rig["node_dq"], rig["node_live"], nc)
     live_g2 = get(rig["node_live"], m)
-    assert np.array_equal(live_g2[:nm], live_g[:nm]) and np.all(live_g2[nm:] == 7.0)
+    # the same formula in another kernel: bitwise equal on the CPU; on CUDA the two kernels may
+    # contract multiply-adds differently (1 ulp, seen on an H100)
+    np.testing.assert_allclose(live_g2[:nm], live_g[:nm], rtol=4e-7, atol=1e-7)
+    assert np.all(live_g2[nm:] == 7.0)
 
 
 def test_warp_then_inverse_same_weights(rig, random_graph):
