@@ -32,7 +32,10 @@ them when the graph is empty: the first frame; only the uncovered ones afterward
 3. New nodes get the transform of the ``node_init`` hook (identity by default; SurfelWarp blends
    the warp of the existing nodes at the new node's position: pass an object with a ``@ti.func
    node_dq(self, position)`` returning the (real wxyz, dual wxyz) vec8; it runs inside the
-   sampling kernel while the node index still holds the nodes from before the call). Their live
+   sampling kernel while the node index still holds the nodes from before the call; a hook that
+   also has a ``@ti.func func_blend_range(self, first)`` is called instead, once, after the
+   call's nodes ``first..count-1`` are appended, to write their transforms with its own
+   top-level loops, as ``tifusion.surfel_fusion.BlendedNodeInit`` does). Their live
    position is their reference position, their on-body flag the source surfel's.
 
 After nodes are added the node index (a ``PointHashGrid`` over the node positions, owned by a
@@ -563,9 +566,15 @@ class GraphBuilder:
                             p = g.voxel_pos[u]
                             g.ref_pos[k] = p
                             g.live_pos[k] = p
-                            g.dq[k] = node_init.node_dq(p)
+                            if ti.static(hasattr(node_init, "func_blend_range")):
+                                g.dq[k] = ti.Vector(_DQ_IDENTITY, dt=ti.f32)      # blended below
+                            else:
+                                g.dq[k] = node_init.node_dq(p)
                             g.neighbours[k] = ti.Vector([-1] * NODE_NEIGHBOURS, dt=ti.i32)
                             g.on_body[k] = s.on_body[g.voxel_src[u]]
+        # 9. A hook with a range pass (BlendedNodeInit) initialises the appended nodes in parallel.
+        if ti.static(hasattr(node_init, "func_blend_range")):
+            node_init.func_blend_range(self._result[None][0])
         self._result[None][1] = g.count[None]
         self._result[None][3] = self._stats[_ST_ACCEPTED] - self._stats[_ST_APPENDED]
         self._result[None][4] = self._stats[_ST_CELLS_DROPPED]

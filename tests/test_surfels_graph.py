@@ -669,10 +669,13 @@ def test_new_node_blends_its_four_nearest_nodes(rig, rng_seed):
     np.testing.assert_allclose(sign * out, want, atol=2e-5)
 
 
-def test_growth_blends_new_nodes_from_the_old_ones(rig, rng_seed):
+@pytest.mark.parametrize("max_new", [256, 7], ids=["parallel", "past_max_new"])
+def test_growth_blends_new_nodes_from_the_old_ones(rig, rng_seed, max_new):
     """Growth with ``BlendedNodeInit``: every new node's transform is the float64 blend of the
-    4 nearest old nodes (cKDTree, ties aside) with the Gaussian weights, the same as the hook's
-    ``node_dq`` at that position; old nodes keep theirs."""
+    4 nearest old nodes (cKDTree, ties aside) with the Gaussian weights, bitwise the same as the
+    hook's one-thread ``node_dq`` at that position — by the parallel chunked scan (the old nodes
+    span several chunks), and with ``max_new`` below the call's new nodes, by it for the first
+    ``max_new`` and the one-thread scan for the rest; old nodes keep theirs."""
     from tifusion.solvers.dualquat import np_dq_blend, np_random_unit_dq
     from tifusion.surfel_fusion import BlendedNodeInit
 
@@ -687,9 +690,11 @@ def test_growth_blends_new_nodes_from_the_old_ones(rig, rng_seed):
     b.build_index()
     f, _ = plane(rng, 4000, (-0.25, -0.05, 1.25), (1, 0, 0), (0, 0, 1))
     start, cnt = s.append_numpy(surfel_rows(f))
-    init = BlendedNodeInit(graph, b.knn.grid)
+    from tifusion.surfel_fusion import BLEND_SCAN_CHUNK
+
+    init = BlendedNodeInit(graph, b.knn.grid, max_new=max_new)
     first, n_new = b.grow(start, cnt, node_init=init)
-    assert first == n0 and n_new > 16
+    assert first == n0 and n_new > 16 and n0 > 3 * BLEND_SCAN_CHUNK
     g = graph.to_numpy()
     np.testing.assert_array_equal(g["dq"][:n0], dq)
     new = g["ref_pos"][n0:].astype(np.float64)

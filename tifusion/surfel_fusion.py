@@ -98,6 +98,10 @@ def state_mismatch(state: dict, config=None, intrinsics=None) -> str:
     return ""
 
 
+#: Old nodes a thread of ``BlendedNodeInit``'s parallel scan covers (its chunk).
+BLEND_SCAN_CHUNK = 64
+
+
 @data_oriented
 class BlendedNodeInit:
     """Node-initialisation hook for graph growth: a new node at reference position g takes the
@@ -107,16 +111,44 @@ class BlendedNodeInit:
     ``grid``: the ``GraphBuilder``'s node index, which holds exactly the nodes that existed
     before the growth call while it samples (the sampler appends nothing when it is stale), so
     its count is the number of nodes that may be blended. The 4 nearest come from a scan of
-    those nodes, one thread per new node (ties to the smaller node index): the threads read the
-    same node at the same step, so on a GPU the scan is broadcast loads, and it measured faster
-    than the index's ring search (H200, 2026-12-24, kernel profile of the 640×480 wave: the
-    appending task 0.34 ms a frame with the scan, 0.65 ms with the ring search).
+    those nodes (ties to the smaller node index).
+
+    Inside the sampler (``func_blend_range``, called by ``GraphBuilder`` after it has appended a
+    call's nodes) the scan is parallel: one thread per (new node, chunk of ``BLEND_SCAN_CHUNK``
+    old nodes) keeps its chunk's 4 nearest, then one thread per new node merges the chunks'
+    lists in chunk order — the same 4 nodes in the same order as one thread scanning them all
+    (``node_dq``, which the first ``max_new`` new nodes of a call no longer wait for: on an H100
+    that one-thread scan of ~900 nodes was 0.35 ms a frame, the sampler's longest task). New nodes
+    past ``max_new`` in one call (a first frame's graph, a reinitialisation) scan in one thread.
+    Scratch: ``max_new`` × ⌈capacity / chunk⌉ × 4 candidates (0.5 MB at the defaults).
     """
 
-    def __init__(self, graph, grid):
+    def __init__(self, graph, grid, max_new: int = 256):
         self.graph = graph
         #: a ``PointHashGrid`` over the existing nodes' reference positions (its count is used).
         self.grid = grid
+        if int(max_new) < 1:
+            raise ValueError(f"BlendedNodeInit: max_new must be >= 1, not {max_new}")
+        #: new nodes of one growth call blended by the parallel scan (the rest: one thread each).
+        self.max_new = int(max_new)
+        self.n_chunks = max(1, -(-int(graph.capacity) // BLEND_SCAN_CHUNK))
+        shape = (self.max_new, self.n_chunks, 4)
+        #: per (new node, chunk): its 4 nearest old nodes (−1 padding) and squared distances, m².
+        self._cand_i = ti.field(ti.i32, shape=shape)
+        self._cand_d = ti.field(ti.f32, shape=shape)
+
+    @ti.func
+    def _func_insert4(self, best_i, best_d, k, d):
+        """The sorted 4-list with candidate (k, d) inserted when strictly nearer than its last."""
+        if d < best_d[3]:
+            # replace the last, bubble it up (static indices)
+            best_d[3] = d
+            best_i[3] = k
+            for s in ti.static(range(3, 0, -1)):
+                if best_d[s] < best_d[s - 1]:
+                    best_d[s], best_d[s - 1] = best_d[s - 1], best_d[s]
+                    best_i[s], best_i[s - 1] = best_i[s - 1], best_i[s]
+        return best_i, best_d
 
     @ti.func
     def _func_nearest4(self, position):
@@ -127,21 +159,13 @@ class BlendedNodeInit:
         best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
         best_i = ti.Vector([-1, -1, -1, -1])
         for k in range(n):
-            d = (g.ref_pos[k] - position).norm_sqr()
-            if d < best_d[3]:
-                # insert into the sorted 4-list: replace the last, bubble it up (static indices)
-                best_d[3] = d
-                best_i[3] = k
-                for s in ti.static(range(3, 0, -1)):
-                    if best_d[s] < best_d[s - 1]:
-                        best_d[s], best_d[s - 1] = best_d[s - 1], best_d[s]
-                        best_i[s], best_i[s - 1] = best_i[s - 1], best_i[s]
+            best_i, best_d = self._func_insert4(best_i, best_d, k, (g.ref_pos[k] - position).norm_sqr())
         return best_i, best_d
 
     @ti.func
-    def node_dq(self, position):
+    def _func_blend(self, best_i, best_d):
+        """The Gaussian-weighted blend of the listed nodes' transforms (identity for none)."""
         g = self.graph
-        best_i, best_d = self._func_nearest4(position)
         out = ti_dq_identity()
         if best_i[0] >= 0:
             r2 = g.node_radius[None] * g.node_radius[None]
@@ -157,6 +181,53 @@ class BlendedNodeInit:
                                ti.Vector([q[2, c] for c in ti.static(range(8))]),
                                ti.Vector([q[3, c] for c in ti.static(range(8))]), w)
         return out
+
+    @ti.func
+    def node_dq(self, position):
+        """The blended transform (real wxyz, dual wxyz) for a node at ``position`` (metres), by a
+        scan in the calling thread."""
+        best_i, best_d = self._func_nearest4(position)
+        return self._func_blend(best_i, best_d)
+
+    @ti.func
+    def func_blend_range(self, first):
+        """``g.dq`` of the nodes ``first..g.count-1`` (appended by this growth call), blended from
+        the ``grid.count`` old nodes by the parallel scan (class docstring). Two top-level loops:
+        called at a kernel's top level, its tasks."""
+        g = self.graph
+        C = ti.static(BLEND_SCAN_CHUNK)
+        NCH = ti.static(self.n_chunks)
+        MN = ti.static(self.max_new)
+        for t in range(MN * NCH):
+            j = t // NCH
+            c = t % NCH
+            n_old = self.grid.count[None]
+            if first + j < g.count[None] and c * C < n_old:
+                p = g.ref_pos[first + j]
+                best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
+                best_i = ti.Vector([-1, -1, -1, -1])
+                for u in range(C):
+                    k = c * C + u
+                    if k < n_old:
+                        best_i, best_d = self._func_insert4(best_i, best_d, k, (g.ref_pos[k] - p).norm_sqr())
+                for s in ti.static(range(4)):
+                    self._cand_i[j, c, s] = best_i[s]
+                    self._cand_d[j, c, s] = best_d[s]
+        for j in range(g.capacity):
+            if first + j < g.count[None]:
+                best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
+                best_i = ti.Vector([-1, -1, -1, -1])
+                if j < MN:
+                    n_old = self.grid.count[None]
+                    for c in range(NCH):
+                        if c * C < n_old:
+                            for s in ti.static(range(4)):
+                                k = self._cand_i[j, c, s]
+                                if k >= 0:
+                                    best_i, best_d = self._func_insert4(best_i, best_d, k, self._cand_d[j, c, s])
+                else:
+                    best_i, best_d = self._func_nearest4(g.ref_pos[first + j])
+                g.dq[first + j] = self._func_blend(best_i, best_d)
 
 
 @data_oriented
