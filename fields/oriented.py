@@ -22,8 +22,10 @@ kernel returns nothing, prints nothing, is not differentiated, and its other arg
 scalars (``ti.i32``, ``ti.f32``, ``ti.f64`` ...), a call only builds a launch context, sets the
 scalars and launches the compiled kernel: Taichi's Python work for a call — its argument
 processing, the template key's extraction (a weak reference made and hashed for ``self``), the
-compilation look-up — is skipped. That work is most of a launch's host time on a GPU (about 20 of
-the ~45 µs a launch costs there), and a frame of the full system makes ~45 launches. Any other
+compilation look-up — is skipped. That work is most of a launch's host time on a GPU (on an H100
+host: a one-task method launch 38.6 µs through Taichi, 11.9 µs fast; 2 ms of host work a frame of
+the full system, whose ~45 launches a frame remain). Module-level kernels get the same with
+``@fast_kernel`` above ``@ti.kernel`` (their template arguments are usually fields). Any other
 call (keywords, a missing argument, an array, matrix or unhashable template argument, a kernel
 with a return value) takes Taichi's path, as before; the argument type checks are Taichi's
 (a float for an integer argument raises ``TaichiRuntimeTypeError``). A cached launch is dropped
