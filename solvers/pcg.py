@@ -880,20 +880,11 @@ class PCGSolver:
         for i in range(self.capacity_rows):
             if i >= self.n[None]:
                 continue
-            D = self.diag[i]
-            for k in ti.static(range(self.block_size)):
-                D[k, k] += lam_
-            Minv = ti_spd_block_inverse(D)
-            self.Minv[i] = Minv
-            r = self.r[i]
             if self.warm[None] != 0:
-                r -= self.Ap[i] + lam_ * self.x[i]
-            z = Minv @ r
-            self.r[i] = r
-            self.z[i] = z
-            self.p[i] = z
-            self.rz[None] += r.dot(z)
-            self.rr[None] += r.dot(r)
+                self.r[i] -= self.Ap[i] + lam_ * self.x[i]
+            rz, rr, _ = self._func_start_row(i, lam_)
+            self.rz[None] += rz
+            self.rr[None] += rr
         self.iterations[None] = 0
         self.converged[None] = 0
         self.active[None] = 1
@@ -982,8 +973,9 @@ class PCGSolver:
 
     @ti.func
     def _func_start_row(self, i, lam_):
-        """Row i of a cold start (r = b already in ``r``, A_ii in ``diag``): M⁻¹ = (A_ii + λI)⁻¹,
-        z = p = M⁻¹r, Ap = 0; returns rᵀz, rᵀr and zᵀz of the row (``dtype``)."""
+        """Row i of a start (the row's residual already in ``r``: b, or b − (A + λI)x0 on a warm
+        start; A_ii in ``diag``): M⁻¹ = (A_ii + λI)⁻¹, z = p = M⁻¹r, Ap = 0; returns rᵀz, rᵀr and
+        zᵀz of the row (``dtype``)."""
         D = self.diag[i]
         for k in ti.static(range(self.block_size)):
             D[k, k] += lam_
