@@ -52,7 +52,7 @@ def main(argv=None):
     ap.add_argument("--seq", default=None, help="an existing sequence (else one is generated)")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--device-memory-gb", type=float, default=None,
-                    help="Taichi's CUDA memory pool size (default: Taichi's)")
+                    help="Taichi's CUDA memory pool size (default: tifusion.runtime.CUDA_POOL_GB)")
     ap.add_argument("--progress", action="store_true", help="print each frame's time as it ends")
     ap.add_argument("--kernel-profile", action="store_true",
                     help="Taichi's kernel profiler on: after the run, print the kernels by total device time "

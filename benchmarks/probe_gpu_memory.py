@@ -53,6 +53,7 @@ def main(argv=None):
     def mark(name):
         ti.sync()
         rows.append((name, gpu_memory_mb()))
+        print(f"[probe] {name}: {rows[-1][1]} MiB", flush=True)     # as it goes: a run cut short keeps its rows
 
     tifusion.init("cuda", device_memory_GB=args.device_memory_gb, cuda_stack_bytes=None)   # the driver default first
     probe = ti.field(ti.f32, shape=4)

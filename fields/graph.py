@@ -50,6 +50,12 @@ VOXEL_UNDECIDED = 0
 VOXEL_ACCEPTED = 1
 VOXEL_REJECTED = 2
 
+#: Voxels per axis of a pointer block of the sampling grid. Taichi hands out a pointer SNode's
+#: blocks from its memory pool in chunks of 16 384 blocks, the first at the first activation:
+#: at 8 (512 voxels of 28 B) that chunk is 236 MB of the pool, at 4 (64 voxels) 29.5 MB, while a
+#: sampling call touches some tens to a few thousand blocks.
+VOXEL_BLOCK_SIZE = 4
+
 
 @data_oriented
 class DeformationGraph:
@@ -62,7 +68,7 @@ class DeformationGraph:
     """
 
     @staticmethod
-    def reserve(copies: int = 1, voxel_cells_per_axis: int = 512, voxel_block_size: int = 8) -> None:
+    def reserve(copies: int = 1, voxel_cells_per_axis: int = 512, voxel_block_size: int = VOXEL_BLOCK_SIZE) -> None:
         """Have the sparse sampling voxels of ``copies`` graphs ready (created now, while SNode
         ids are low, as far as free ones are missing) for graphs constructed later with the same
         layout (see ``tifusion.fields.sparse.reserve``)."""
@@ -75,7 +81,7 @@ class DeformationGraph:
         sparse.release(self._sparse)
 
     def __init__(self, capacity: int = NODE_CAPACITY, node_radius: float = NODE_RADIUS_M,
-                 voxel_cells_per_axis: int = 512, voxel_block_size: int = 8, cell_capacity: int = 65536):
+                 voxel_cells_per_axis: int = 512, voxel_block_size: int = VOXEL_BLOCK_SIZE, cell_capacity: int = 65536):
         _require_taichi()
         if capacity < 1:
             raise ValueError(f"DeformationGraph: capacity must be >= 1, not {capacity}")

@@ -82,6 +82,13 @@ def _func_order_key_inverse(k):
     return v
 
 
+#: Cells per axis of a pointer block (the bitmasked leaf's edge). Taichi hands out a pointer
+#: SNode's blocks from its memory pool in chunks of 16 384 blocks, the first chunk at the first
+#: activation: at 8 (512 cells of 8 B) a grid's first chunk is 68 MB of the pool, at 4 (64 cells)
+#: 8.5 MB, while a body or a frame's surfels occupy some tens to hundreds of blocks.
+BLOCK_SIZE = 4
+
+
 @data_oriented
 class PointHashGrid:
     """Points binned into the cubic cells of a uniform grid, each cell a contiguous index range.
@@ -105,7 +112,7 @@ class PointHashGrid:
     """
 
     @staticmethod
-    def reserve(copies: int = 1, cells_per_axis: int = 256, block_size: int = 8) -> None:
+    def reserve(copies: int = 1, cells_per_axis: int = 256, block_size: int = BLOCK_SIZE) -> None:
         """Have the sparse cells of ``copies`` grids ready (created now, while SNode ids are low,
         as far as free ones are missing) for grids constructed later with the same layout (see
         ``tifusion.fields.sparse.reserve``)."""
@@ -116,7 +123,7 @@ class PointHashGrid:
         must not be used afterwards."""
         sparse.release(self._sparse)
 
-    def __init__(self, capacity: int, cells_per_axis: int = 256, block_size: int = 8):
+    def __init__(self, capacity: int, cells_per_axis: int = 256, block_size: int = BLOCK_SIZE):
         _require_taichi()
         if capacity < 1:
             raise ValueError(f"PointHashGrid: capacity must be >= 1, not {capacity}")

@@ -42,6 +42,11 @@ SURFEL_CAPACITY = 500_000
 # a serial pass over at most 128 group sums; larger capacities only lengthen that pass).
 COMPACT_CHUNK = 128
 
+# The compaction moves rows through a shadow copy of the per-surfel fields in this many windows
+# of destination rows, one after another, so the shadow holds capacity / COMPACT_WINDOWS rows
+# (18 MB instead of 72 MB at the default capacity) for two more device tasks per window.
+COMPACT_WINDOWS = 4
+
 # Host-side row groups of the per-surfel fields: (name, components, numpy dtype). ``color`` is
 # stored packed (one u32 a surfel) and exchanged with numpy as (n, 3) u8.
 PER_SURFEL = (
@@ -180,10 +185,13 @@ class Surfels:
         self._per_surfel = [self.ref_pos_conf, self.ref_normal_radius, self.live_pos_conf,
                             self.live_normal_radius, self.color, self.t_init, self.t_obs, self.node_ids,
                             self.node_weights, self.on_body, self.body_ids, self.body_weights]
-        #: shadow copy of every per-surfel field, same shapes and dtypes.
-        self._shadow = [self._like(f) for f in self._per_surfel]
-        #: (cap,) i32: destination row of a kept surfel.
-        self._dest = ti.field(ti.i32, shape=cap)
+        #: rows a compaction window moves (a multiple of COMPACT_CHUNK) and the windows.
+        self._window = min(cap, -(-(-(-cap // COMPACT_WINDOWS)) // COMPACT_CHUNK) * COMPACT_CHUNK)
+        self._n_windows = -(-cap // self._window)
+        #: shadow of every per-surfel field for one window: (window,) rows, same dtypes.
+        self._shadow = [self._like(f, self._window) for f in self._per_surfel]
+        #: (cap,) i32: source row of each destination row of the compaction.
+        self._src = ti.field(ti.i32, shape=cap)
         self._n_chunks = (cap + COMPACT_CHUNK - 1) // COMPACT_CHUNK
         self._n_groups = (self._n_chunks + COMPACT_CHUNK - 1) // COMPACT_CHUNK
         #: kept rows per chunk, their offsets within a group; per-group sums and offsets.
@@ -199,10 +207,10 @@ class Surfels:
     def _vec(self, n, dtype):
         return ti.Vector.field(n, dtype, shape=self.capacity, layout=ti.Layout.SOA)
 
-    def _like(self, f):
+    def _like(self, f, rows):
         if isinstance(f, ti.MatrixField):
-            return self._vec(f.n, f.dtype)
-        return ti.field(f.dtype, shape=self.capacity)
+            return ti.Vector.field(f.n, f.dtype, shape=rows, layout=ti.Layout.SOA)
+        return ti.field(f.dtype, shape=rows)
 
     # ------------------------------------------------------------------ device-side appends
 
@@ -314,26 +322,32 @@ class Surfels:
                 self._group_off[g] = s
                 s += self._group_sum[g]
             self._new_count[None] = s
-        # 4. destination of every kept row
+        # 4. source row of every destination row
         for c in range(n0):
             n = self.count[None]
             o = self._group_off[c // F] + self._chunk_off[c]
             for j in range(F):
                 i = c * F + j
                 if i < n and keep[i] != 0:
-                    self._dest[i] = o
+                    self._src[o] = i
                     o += 1
-        # 5. kept rows past the first hole into the shadow (rows before it do not move) ...
-        for i in range(self.capacity):
-            if self._first_hole[None] < i and i < self.count[None] and keep[i] != 0:
-                d = self._dest[i]
-                for k in ti.static(range(len(self._per_surfel))):
-                    self._shadow[k][d] = self._per_surfel[k][i]
-        # 6. ... and back
-        for j in range(self.capacity):
-            if self._first_hole[None] <= j and j < self._new_count[None]:
-                for k in ti.static(range(len(self._per_surfel))):
-                    self._per_surfel[k][j] = self._shadow[k][j]
+        # 5. Destination rows from the first hole on (rows before it do not move), a window of
+        #    WIN rows at a time: its sources into the shadow, then the shadow into its rows. A
+        #    source row is never before its destination, so a window reads no row that an earlier
+        #    window wrote, and writes none that a later window reads.
+        WIN = ti.static(self._window)
+        for w in ti.static(range(self._n_windows)):
+            for t in range(WIN):
+                j = self._first_hole[None] + w * WIN + t
+                if j < self._new_count[None]:
+                    i = self._src[j]
+                    for k in ti.static(range(len(self._per_surfel))):
+                        self._shadow[k][t] = self._per_surfel[k][i]
+            for t in range(WIN):
+                j = self._first_hole[None] + w * WIN + t
+                if j < self._new_count[None]:
+                    for k in ti.static(range(len(self._per_surfel))):
+                        self._per_surfel[k][j] = self._shadow[k][t]
         self.last_removed[None] = self.count[None] - self._new_count[None]
         self.count[None] = self._new_count[None]
 

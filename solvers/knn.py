@@ -36,7 +36,7 @@ import taichi as ti
 from tifusion.fields.oriented import data_oriented
 from taichi.lang import impl as _ti_impl
 
-from tifusion.fields.hashgrid import PointHashGrid
+from tifusion.fields.hashgrid import BLOCK_SIZE as HASH_BLOCK_SIZE, PointHashGrid
 
 # Neighbours per query: fixed (the blend and the deformation terms use 4), a compile-time size.
 K_NEIGHBOURS = 4
@@ -299,7 +299,7 @@ class BodyKNN:
     """
 
     def __init__(self, point_capacity: int, options: "KNNOptions | None" = None,
-                 cells_per_axis: int = 256, block_size: int = 8, cell_parallel_capacity: int = 4096):
+                 cells_per_axis: int = 256, block_size: int = HASH_BLOCK_SIZE, cell_parallel_capacity: int = 4096):
         self.options = (options or KNNOptions()).validate()
         self.grid = PointHashGrid(point_capacity, cells_per_axis=cells_per_axis, block_size=block_size)
         offsets, lower_bound, ring, ring_end = np_offset_table(MAX_RINGS)

@@ -191,22 +191,25 @@ def _func_cholesky(D, mu, threshold):
     """Lower Cholesky factor L of D + μI (B×B symmetric, lower triangle read) and 1 when every
     pivot exceeds ``threshold``, else 0 (pivots are clamped to the threshold to stay finite).
 
-    Runtime loops, not static ones: the factorisation runs once per row and solve, and unrolled
-    it would compile four times slower (0.9 s against 0.2 s for a 6×6 float64 inverse)."""
+    Static (unrolled) loops: with runtime loops the blocks are indexed at run time, so CUDA
+    keeps them in local memory (576 B a thread for the inverse's four 6×6 blocks), and the
+    driver reserves the largest kernel's local memory for every thread the card can hold
+    (~100 MB more at 624 B than at 256 B). Unrolled they stay in registers; the inverse compiles
+    slower (0.9 s against 0.2 s for a 6×6 float64 inverse on a CPU)."""
     B = ti.static(D.n)
     L = D * 0
     ok = 1
-    for c in range(B):
+    for c in ti.static(range(B)):
         s = D[c, c] + mu
-        for k in range(c):
+        for k in ti.static(range(c)):
             s -= L[c, k] * L[c, k]
         if not s > threshold:
             ok = 0
         d = ti.sqrt(ti.max(s, threshold))
         L[c, c] = d
-        for r in range(c + 1, B):
+        for r in ti.static(range(c + 1, B)):
             t = D[r, c]
-            for k in range(c):
+            for k in ti.static(range(c)):
                 t -= L[r, k] * L[c, k]
             L[r, c] = t / d
     return L, ok
@@ -214,21 +217,21 @@ def _func_cholesky(D, mu, threshold):
 
 @ti.func
 def _func_cholesky_inverse(L):
-    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ from a lower Cholesky factor L (runtime loops, see _func_cholesky)."""
+    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ from a lower Cholesky factor L (static loops, see _func_cholesky)."""
     B = ti.static(L.n)
     Li = L * 0
-    for c in range(B):
+    for c in ti.static(range(B)):
         Li[c, c] = 1.0 / L[c, c]
-        for r in range(c + 1, B):
+        for r in ti.static(range(c + 1, B)):
             t = L[r, c] * 0
-            for k in range(c, r):
+            for k in ti.static(range(c, r)):
                 t -= L[r, k] * Li[k, c]
             Li[r, c] = t / L[r, r]
     inv = L * 0
-    for r in range(B):
-        for c in range(r, B):
+    for r in ti.static(range(B)):
+        for c in ti.static(range(r, B)):
             t = L[0, 0] * 0
-            for k in range(c, B):
+            for k in ti.static(range(c, B)):
                 t += Li[k, r] * Li[k, c]
             inv[r, c] = t
             inv[c, r] = t
@@ -240,14 +243,14 @@ def _func_spd_block_inverse(D):
     """(inverse, mode) of a symmetric B×B block; mode 0 plain Cholesky, 1 damped, 2 diagonal, 3 zero."""
     B = ti.static(D.n)
     scale = ti.abs(D[0, 0])
-    for k in range(1, B):
+    for k in ti.static(range(1, B)):
         scale = ti.max(scale, ti.abs(D[k, k]))
     inv = D * 0
     mode = 3
     if scale > 0:
         threshold = PIVOT_REL * scale
         mu = scale * 0
-        for attempt in range(2):
+        for attempt in ti.static(range(2)):
             if mode == 3:
                 L, ok = _func_cholesky(D, mu, threshold)
                 if ok == 1:
@@ -257,7 +260,7 @@ def _func_spd_block_inverse(D):
         if mode == 3:
             # Indefinite block (not a JᵀJ): scalar Jacobi on |D_kk|, zero where D_kk vanishes.
             mode = 2
-            for k in range(B):
+            for k in ti.static(range(B)):
                 d = ti.abs(D[k, k])
                 if d > threshold:
                     inv[k, k] = 1.0 / d
@@ -1501,6 +1504,11 @@ class PCGSolver:
         if bt:
             if bt & (bt - 1) or not 1 <= bt <= 1024:
                 raise ValueError(f"PCGSolver.solve: block_threads must be a power of two in [1, 1024], not {bt}")
+            from tifusion.runtime import max_block_threads
+
+            if bt > max_block_threads():
+                raise ValueError(f"PCGSolver.solve: block_threads = {bt} exceeds the runtime's largest thread "
+                                 f"block ({max_block_threads()}: ti.init's max_block_dim)")
             shared = block_solve_shared_bytes(bt, self.dtype)
             if shared > BLOCK_SHARED_LIMIT:
                 raise ValueError(f"PCGSolver.solve: block_threads = {bt} needs {shared} B of shared memory in "

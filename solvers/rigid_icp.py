@@ -232,37 +232,36 @@ def ti_solve_spd6(A, b):
     """x with A x = b for a symmetric positive definite 6×6 A (float64), and ok (i32).
 
     Cholesky A = L Lᵀ, then two triangular solves. ok = 0 (and x = 0) when a pivot is at or below
-    PIVOT_REL times its diagonal entry (A singular, or not positive definite). Runtime loops,
-    not static ones: one serial thread runs this once per iteration, and the unrolled form only
-    compiles slower."""
+    PIVOT_REL times its diagonal entry (A singular, or not positive definite). Static loops:
+    with runtime ones A and L are indexed at run time and CUDA keeps them in local memory
+    (576 B a thread), which the driver reserves for every thread the card can hold."""
     L = ti.Matrix.zero(ti.f64, 6, 6)
     x = ti.Vector.zero(ti.f64, 6)
     ok = 1
-    for c in range(6):
+    for c in ti.static(range(6)):
         s = A[c, c]
-        for k in range(c):
+        for k in ti.static(range(c)):
             s -= L[c, k] * L[c, k]
         if not (s > PIVOT_REL * A[c, c] and s > 0.0):
             ok = 0
             s = 1.0
         d = ti.sqrt(s)
         L[c, c] = d
-        for r in range(c + 1, 6):
+        for r in ti.static(range(c + 1, 6)):
             e = A[r, c]
-            for k in range(c):
+            for k in ti.static(range(c)):
                 e -= L[r, k] * L[c, k]
             L[r, c] = e / d
     if ok != 0:
         y = ti.Vector.zero(ti.f64, 6)
-        for r in range(6):
+        for r in ti.static(range(6)):
             e = b[r]
-            for k in range(r):
+            for k in ti.static(range(r)):
                 e -= L[r, k] * y[k]
             y[r] = e / L[r, r]
-        for rr in range(6):
-            r = 5 - rr
+        for r in ti.static(range(5, -1, -1)):
             e = y[r]
-            for k in range(r + 1, 6):
+            for k in ti.static(range(r + 1, 6)):
                 e -= L[k, r] * x[k]
             x[r] = e / L[r, r]
     return x, ok

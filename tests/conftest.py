@@ -70,7 +70,9 @@ def pytest_addoption(parser):
 def taichi_runtime(request):
     """Start Taichi for the module's tests, reset it afterwards."""
     arch = request.config.getoption("--arch")
-    tifusion.init(arch=arch, debug=False)
+    # The module's many reserved sparse grids (below) need more of Taichi's CUDA memory pool
+    # than one reconstruction (tifusion.runtime.CUDA_POOL_GB): Taichi's own default of 1 GB.
+    tifusion.init(arch=arch, debug=False, **({"device_memory_GB": 1.0} if arch != "cpu" else {}))
     # A module builds many containers in one runtime: their sparse grids are created first,
     # while SNode ids are low (tifusion.fields.sparse; past id 1024 the runtime is corrupted).
     from tifusion.fields.graph import DeformationGraph

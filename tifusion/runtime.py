@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 
 log = logging.getLogger("tifusion")
 
@@ -20,7 +21,76 @@ def _cuda_available() -> bool:
 
 
 #: CUDA per-thread stack limit set at start, bytes (see ``init``)
-CUDA_STACK_BYTES = 256
+CUDA_STACK_BYTES = 128
+
+#: Taichi's CUDA memory pool (``ti.init(device_memory_GB=...)``), GB, unless the caller or
+#: ``TIFUSION_CUDA_POOL_GB`` gives another (see ``init``).
+CUDA_POOL_GB = 0.2
+
+
+#: Thread blocks per SM that Taichi's grid-stride loops are launched with on CUDA (its
+#: ``saturating_grid_dim`` = SMs × this): 16 blocks of 128 threads fill an SM's 2048 threads.
+#: Taichi's own default (SMs × 64) is 4× that, and it keeps a 20-byte random state for each of
+#: ``saturating_grid_dim × max_block_dim`` threads: 173 MB on an H100, 43 MB at 16.
+CUDA_BLOCKS_PER_SM = 16
+
+#: Largest thread block on CUDA (``ti.init(max_block_dim=...)``): the package's block-wide
+#: kernels take at most 512 threads, and Taichi keeps a random state for each of
+#: ``saturating_grid_dim × max_block_dim`` threads (the card's 1024 doubles them).
+CUDA_MAX_BLOCK_DIM = 512
+
+
+def _cuda_sm_count() -> int | None:
+    """The first CUDA device's multiprocessor count from the driver, or None (no driver)."""
+    import ctypes
+
+    try:
+        lib = ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return None
+    n, dev = ctypes.c_int(), ctypes.c_int()
+    if lib.cuInit(0) != 0 or lib.cuDeviceGet(ctypes.byref(dev), 0) != 0:
+        return None
+    if lib.cuDeviceGetAttribute(ctypes.byref(n), 16, dev) != 0:   # CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT
+        return None
+    return int(n.value) if n.value > 0 else None
+
+
+def _cuda_grid(kwargs) -> dict:
+    """``kwargs`` for ``ti.init`` on CUDA with ``saturating_grid_dim`` filled in (SMs ×
+    ``CUDA_BLOCKS_PER_SM``) unless given; ``TIFUSION_SATURATING_GRID=0`` keeps Taichi's."""
+    if os.environ.get("TIFUSION_SATURATING_GRID", "1") == "0":
+        return kwargs
+    out = dict(kwargs)
+    out.setdefault("max_block_dim", CUDA_MAX_BLOCK_DIM)
+    sms = _cuda_sm_count()
+    if sms is not None:
+        out.setdefault("saturating_grid_dim", sms * CUDA_BLOCKS_PER_SM)
+    return out
+
+
+def max_block_threads() -> int:
+    """The largest thread block a kernel may ask for (``ti.loop_config(block_dim=...)``) on the
+    running arch: Taichi's ``max_block_dim`` (1024 on the CPU)."""
+    import taichi as ti
+
+    return int(ti.lang.impl.current_cfg().max_block_dim or 1024)
+
+
+def _cuda_pool_gb(kwargs) -> dict:
+    """``kwargs`` for ``ti.init`` on CUDA with the memory pool's size filled in."""
+    if "device_memory_GB" in kwargs or "device_memory_fraction" in kwargs:
+        return kwargs
+    env = os.environ.get("TIFUSION_CUDA_POOL_GB")
+    gb = CUDA_POOL_GB
+    if env:
+        try:
+            gb = float(env)
+        except ValueError:
+            raise ValueError(f"TIFUSION_CUDA_POOL_GB must be a number of GB, not {env!r}") from None
+        if not gb > 0:
+            raise ValueError(f"TIFUSION_CUDA_POOL_GB must be > 0, not {env!r}")
+    return dict(kwargs, device_memory_GB=gb)
 
 
 def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None = CUDA_STACK_BYTES, **kwargs) -> str:
@@ -32,10 +102,19 @@ def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None =
     ``ti.init`` (for example ``device_memory_GB``). Calling it again re-initialises Taichi:
     every field built before is invalid afterwards.
 
-    On CUDA the context's per-thread stack limit is set to ``cuda_stack_bytes`` (default 256;
+    On CUDA the context's per-thread stack limit is set to ``cuda_stack_bytes`` (default 128;
     None leaves the driver's 1 KiB): the driver reserves it for every resident thread of the
     card and raises it by itself for a kernel that needs more, so the default gives back ~100 MB
     of device memory that no kernel uses (``tifusion.fields.staging.cuda_stack_limit``).
+
+    On CUDA Taichi reserves its memory pool, from which the sparse grids' blocks come, at start:
+    ``CUDA_POOL_GB`` (0.2 GB) unless ``device_memory_GB`` / ``device_memory_fraction`` is
+    passed or ``TIFUSION_CUDA_POOL_GB`` is set (Taichi's own default is 1 GB). A scene whose
+    sparse grids outgrow it stops with Taichi's out-of-memory error; raise it then. Grid-stride
+    loops are launched with ``CUDA_BLOCKS_PER_SM`` blocks per SM (``saturating_grid_dim``) and
+    blocks are at most ``CUDA_MAX_BLOCK_DIM`` threads (``max_block_dim``) unless given, which
+    also shrinks the random states Taichi keeps per launchable thread (173 → 22 MB on an H100);
+    ``TIFUSION_SATURATING_GRID=0`` keeps Taichi's defaults for both.
     """
     import taichi as ti  # imported here: `import tifusion` (and numpy-only CLI commands) stay Taichi-free
 
@@ -48,7 +127,7 @@ def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None =
     if arch in ("auto", "cuda"):
         if arch == "cuda" or _cuda_available():
             try:
-                ti.init(arch=ti.cuda, **opts)
+                ti.init(arch=ti.cuda, **_cuda_grid(_cuda_pool_gb(opts)))
                 if ti.lang.impl.current_cfg().arch != ti.cuda:
                     raise RuntimeError("Taichi fell back from CUDA")
                 chosen = "cuda"
