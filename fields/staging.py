@@ -101,7 +101,8 @@ def cuda_stack_limit(set_to: int | None = None) -> int | None:
 
     The driver reserves the limit for every thread the card can hold at once (132 SMs × 2048 on
     an H100 or H200: 1 KiB, its default, is ~280 MB of device memory) and raises it by itself
-    when a kernel needs more (tifusion's largest need 624 B, measured on an H200), so a small
+    when a kernel needs more (tifusion's largest need 192 B since its 6×6 solves are unrolled, 624 B
+    before; measured on an H200), so a small
     limit at start only gives back what no kernel uses."""
     lib = _cuda_driver()
     if not lib:
