@@ -1,6 +1,6 @@
 """Where the process's GPU memory goes: nvidia-smi's figure for this process at each stage.
 
-    python benchmarks/probe_gpu_memory.py --seq SEQ [--device-memory-gb 0.35] [--frames 6]
+    python benchmarks/probe_gpu_memory.py --seq SEQ [--device-memory-gb GB] [--stack-limit B] [--frames 6]
 
 Stages: after ``ti.init`` and one trivial kernel (the CUDA context, Taichi's runtime and its
 memory pool), after the ``Reconstructor`` is built (its fields), after the first frame (the
@@ -34,7 +34,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seq", required=True)
     ap.add_argument("--frames", type=int, default=6)
-    ap.add_argument("--device-memory-gb", type=float, default=0.35)   # 0.2 GB: too small (device assert)
+    ap.add_argument("--device-memory-gb", type=float, default=None,
+                    help="Taichi's CUDA pool, GB (default tifusion.runtime.CUDA_POOL_GB; 0.1: too small, a device assert)")
     ap.add_argument("--body-mode", default="track")
     ap.add_argument("--stack-limit", type=int, default=None,
                     help="set the CUDA per-thread stack limit (bytes) right after ti.init (the driver "
@@ -55,6 +56,10 @@ def main(argv=None):
         rows.append((name, gpu_memory_mb()))
         print(f"[probe] {name}: {rows[-1][1]} MiB", flush=True)     # as it goes: a run cut short keeps its rows
 
+    from tifusion.runtime import CUDA_POOL_GB
+
+    if args.device_memory_gb is None:
+        args.device_memory_gb = CUDA_POOL_GB
     tifusion.init("cuda", device_memory_GB=args.device_memory_gb, cuda_stack_bytes=None)   # the driver default first
     probe = ti.field(ti.f32, shape=4)
 
