@@ -785,6 +785,15 @@ def test_one_block_solve_arguments(rig64):
         rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], block_threads=3)
     with pytest.raises(ValueError, match="shared memory"):
         rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], block_threads=1024)   # 72 KiB in f64
+    import tifusion.runtime
+
+    limit = tifusion.runtime.max_block_threads
+    try:
+        tifusion.runtime.max_block_threads = lambda: 256           # a runtime started with max_block_dim 256
+        with pytest.raises(ValueError, match="largest thread block"):
+            rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], block_threads=512)
+    finally:
+        tifusion.runtime.max_block_threads = limit
     assert pcg.block_solve_shared_bytes(1024, ti.f32) <= pcg.BLOCK_SHARED_LIMIT     # the warp solver's f32
     with pytest.raises(ValueError, match="cold start"):
         rig64["solver"].solve(rig64["A"], rig64["b"], rig64["x"], warm_start=True, block_threads=1)

@@ -31,7 +31,8 @@ CUDA_POOL_GB = 0.2
 #: Thread blocks per SM that Taichi's grid-stride loops are launched with on CUDA (its
 #: ``saturating_grid_dim`` = SMs × this): 16 blocks of 128 threads fill an SM's 2048 threads.
 #: Taichi's own default (SMs × 64) is 4× that, and it keeps a 20-byte random state for each of
-#: ``saturating_grid_dim × max_block_dim`` threads: 173 MB on an H100, 43 MB at 16.
+#: ``saturating_grid_dim × max_block_dim`` threads: 173 MB on an H100, 22 MB at 16 with
+#: ``CUDA_MAX_BLOCK_DIM``.
 CUDA_BLOCKS_PER_SM = 16
 
 #: Largest thread block on CUDA (``ti.init(max_block_dim=...)``): the package's block-wide
@@ -104,8 +105,8 @@ def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None =
 
     On CUDA the context's per-thread stack limit is set to ``cuda_stack_bytes`` (default 128;
     None leaves the driver's 1 KiB): the driver reserves it for every resident thread of the
-    card and raises it by itself for a kernel that needs more, so the default gives back ~100 MB
-    of device memory that no kernel uses (``tifusion.fields.staging.cuda_stack_limit``).
+    card and raises it by itself for a kernel that needs more, so the default gives back ~230 MB
+    (H100) of device memory that no kernel uses (``tifusion.fields.staging.cuda_stack_limit``).
 
     On CUDA Taichi reserves its memory pool, from which the sparse grids' blocks come, at start:
     ``CUDA_POOL_GB`` (0.2 GB) unless ``device_memory_GB`` / ``device_memory_fraction`` is
