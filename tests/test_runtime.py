@@ -40,3 +40,24 @@ def test_max_block_threads_is_the_running_limit():
 
     assert runtime.max_block_threads() == int(ti.lang.impl.current_cfg().max_block_dim or 1024)
     assert runtime.max_block_threads() >= runtime.CUDA_MAX_BLOCK_DIM
+
+
+def test_cli_names_the_pool_on_a_device_assert(monkeypatch, capsys):
+    from tifusion import cli
+
+    def boom(args):
+        raise RuntimeError("[cuda_driver.h:operator()@92] CUDA Error CUDA_ERROR_ASSERT: device-side assert "
+                           "triggered while calling stream_synchronize (cuStreamSynchronize)")
+
+    monkeypatch.setattr(cli, "_cmd_config", boom)
+    monkeypatch.setenv("TIFUSION_CUDA_POOL_GB", "0.3")
+    assert cli.main(["config", "--dump"]) == cli.EXIT_DEVICE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "TIFUSION_CUDA_POOL_GB" in err[0] and "0.3 GB" in err[0]
+
+    def other(args):
+        raise RuntimeError("something else")
+
+    monkeypatch.setattr(cli, "_cmd_config", other)
+    with pytest.raises(RuntimeError, match="something else"):       # not hidden: a traceback, as before
+        cli.main(["config", "--dump"])

@@ -22,6 +22,8 @@ import scipy.sparse as sp
 
 PROG = "tifusion"
 EXIT_USAGE = 2
+#: Exit status when the GPU stopped the run (a device-side assert: the CUDA context is gone).
+EXIT_DEVICE = 1
 
 
 class UsageError(Exception):
@@ -528,3 +530,21 @@ def main(argv=None) -> int:
         message = " ".join(_error_message(exc).split())  # one line, whatever the message holds
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
+    except RuntimeError as exc:
+        if "CUDA_ERROR_ASSERT" not in str(exc):
+            raise
+        print(f"{PROG}: error: {_device_assert_message()}", file=sys.stderr)
+        return EXIT_DEVICE
+
+
+def _device_assert_message() -> str:
+    """One line for a CUDA device-side assert: most often Taichi's memory pool ran out (the
+    sparse grids of a large scene), which ``TIFUSION_CUDA_POOL_GB`` raises."""
+    import os
+
+    from .runtime import CUDA_POOL_GB
+
+    pool = os.environ.get("TIFUSION_CUDA_POOL_GB") or f"{CUDA_POOL_GB}"
+    return (f"the GPU stopped the run with a device-side assert (CUDA_ERROR_ASSERT), most often Taichi's "
+            f"memory pool running out ({pool} GB): run again with a larger TIFUSION_CUDA_POOL_GB, e.g. 1; "
+            f"outputs written before stay as they were")
