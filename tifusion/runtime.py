@@ -111,7 +111,7 @@ def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None =
     On CUDA Taichi reserves its memory pool, from which the sparse grids' blocks come, at start:
     ``CUDA_POOL_GB`` (0.2 GB) unless ``device_memory_GB`` / ``device_memory_fraction`` is
     passed or ``TIFUSION_CUDA_POOL_GB`` is set (Taichi's own default is 1 GB). A scene whose
-    sparse grids outgrow it stops with Taichi's out-of-memory error; raise it then. Grid-stride
+    sparse grids outgrow it stops on a device-side assert (``tifusion`` says so in one line); raise it then. Grid-stride
     loops are launched with ``CUDA_BLOCKS_PER_SM`` blocks per SM (``saturating_grid_dim``) and
     blocks are at most ``CUDA_MAX_BLOCK_DIM`` threads (``max_block_dim``) unless given, which
     also shrinks the random states Taichi keeps per launchable thread (173 → 22 MB on an H100);
