@@ -185,8 +185,8 @@ class Surfels:
         self._per_surfel = [self.ref_pos_conf, self.ref_normal_radius, self.live_pos_conf,
                             self.live_normal_radius, self.color, self.t_init, self.t_obs, self.node_ids,
                             self.node_weights, self.on_body, self.body_ids, self.body_weights]
-        #: rows a compaction window moves (a multiple of COMPACT_CHUNK) and the windows.
-        self._window = min(cap, -(-(-(-cap // COMPACT_WINDOWS)) // COMPACT_CHUNK) * COMPACT_CHUNK)
+        #: rows a compaction window moves (⌈capacity / COMPACT_WINDOWS⌉) and the windows.
+        self._window = -(-cap // COMPACT_WINDOWS)
         self._n_windows = -(-cap // self._window)
         #: shadow of every per-surfel field for one window: (window,) rows, same dtypes.
         self._shadow = [self._like(f, self._window) for f in self._per_surfel]
