@@ -137,8 +137,9 @@ class DeformationGraph:
         self.voxel_pos = grid["voxel_pos"]
         self.voxel_block_snode = grid.block_snode
         self.voxel_snode = grid.cell_snode
-        # (nv/b)³ i32: 1 while a sampling call has claimed the block's activation.
-        self._voxel_claim = ti.field(ti.i32, shape=(nv // b,) * 3)
+        # (nv/b)³ bits (u32 words, sparse.claim_field): set while a sampling call has claimed
+        # the block's activation.
+        self._voxel_claim = sparse.claim_field(nv // b)
         #: () ivec3: world voxel coordinates of local voxel (0, 0, 0) (even, so 2×2×2 cells align).
         self.voxel_base = ti.Vector.field(3, ti.i32, shape=())
         #: () f32, metres: voxel edge of the last sampling call.

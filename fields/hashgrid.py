@@ -167,10 +167,12 @@ class PointHashGrid:
         self.cell_size_requested = ti.field(ti.f32, shape=())   # metres, before fitting the domain
         self.cell_size_enlarged = ti.field(ti.i32, shape=())    # 1 when the domain forced a bigger cell
         self._fill = ti.field(ti.i32, shape=())                 # scratch: range allocator
-        # scratch: _block_claim, dense (cells_per_axis / block_size)³ i32, 1 while a build has
-        # claimed the block's activation (cleared with the blocks at the next build).
+        # scratch: _block_claim, (cells_per_axis / block_size)³ bits (u32 words,
+        # sparse.claim_field), set while a build has claimed the block's activation (cleared with
+        # the blocks at the next build).
         nb = self.cells_per_axis // self.block_size
-        self._block_claim = ti.field(ti.i32, shape=(nb, nb, nb))
+        self._blocks_per_axis = nb
+        self._block_claim = sparse.claim_field(nb)
         # scratch: bounding box as order-preserving i32 keys of the f32 coordinates
         self._bbox_key_lo = ti.Vector.field(3, ti.i32, shape=())
         self._bbox_key_hi = ti.Vector.field(3, ti.i32, shape=())
@@ -220,7 +222,7 @@ class PointHashGrid:
         for I in ti.grouped(self.cell_snode):
             ti.deactivate(self.cell_snode, I)
         for B in ti.grouped(self.block_snode):   # block coordinates
-            self._block_claim[B] = 0
+            sparse.ti_clear_claim(self._block_claim, B, ti.static(self._blocks_per_axis))
             ti.deactivate(self.block_snode, B)
 
         # Bounding box with integer atomics on order-preserving keys: float atomic min/max are
@@ -271,7 +273,7 @@ class PointHashGrid:
         for p in range(self.capacity):
             if p < count:
                 b = self._func_cell_of(points[p]) // self.block_size
-                if ti.atomic_or(self._block_claim[b], 1) == 0:
+                if sparse.ti_claim_block(self._block_claim, b, ti.static(self._blocks_per_axis)) == 1:
                     ti.activate(self.block_snode, b)
         # Count (the atomic adds activate cells; the old value is the point's rank in its cell),
         # give each active cell a range, scatter.
@@ -309,7 +311,7 @@ class PointHashGrid:
             ti.deactivate(self.cell_snode, I)
         for I in ti.grouped(self.block_snode):
             # a claim left set would stop the next build from activating the block up front
-            self._block_claim[I] = 0
+            sparse.ti_clear_claim(self._block_claim, I, ti.static(self._blocks_per_axis))
             ti.deactivate(self.block_snode, I)
         for k in range(cells.shape[0]):
             c = ti.Vector([cells[k, 0], cells[k, 1], cells[k, 2]])

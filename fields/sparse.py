@@ -130,3 +130,42 @@ def release(grid: SparseCells) -> None:
     free = _free_lists().setdefault(grid.key, [])
     if all(g is not grid for g in free):
         free.append(grid)
+
+
+# ---- block claims: one bit a pointer block -------------------------------------------------
+# A build that activates blocks from many threads lets one thread per block do it (each thread
+# finding a block empty would otherwise take its lock). The claim flags are one bit a block in
+# u32 words, (blocks³ / 32) words: 0.26 MB for 128³ blocks, where an i32 a block was 8.4 MB.
+
+
+def claim_words(blocks: int) -> int:
+    """u32 words holding one claim bit for each of ``blocks``³ pointer blocks."""
+    return max(-(-int(blocks) ** 3 // 32), 1)
+
+
+def claim_field(blocks: int):
+    """The (claim_words(blocks),) u32 claim bits of a grid of ``blocks``³ blocks, all 0."""
+    return ti.field(ti.u32, shape=claim_words(blocks))
+
+
+@ti.func
+def _func_claim_slot(b, blocks):
+    lin = (b[0] * blocks + b[1]) * blocks + b[2]
+    return lin >> 5, ti.u32(1) << ti.cast(lin & 31, ti.u32)
+
+
+@ti.func
+def ti_claim_block(claims: ti.template(), b, blocks):
+    """1 for the one caller that sets block ``b``'s (ivec3, block coordinates) claim bit, 0 for
+    every other (``blocks``: blocks per axis)."""
+    w, bit = _func_claim_slot(b, blocks)
+    old = ti.atomic_or(claims[w], bit)
+    return ti.select((old & bit) == ti.u32(0), 1, 0)
+
+
+@ti.func
+def ti_clear_claim(claims: ti.template(), b, blocks):
+    """Zero the word that holds block ``b``'s claim bit. Called for every active block of a grid
+    in whose blocks each set bit was claimed (and activated), this clears all claims."""
+    w, _ = _func_claim_slot(b, blocks)
+    claims[w] = ti.u32(0)

@@ -6,9 +6,11 @@ Index map (``render_index_map``, one launch). Every live surfel is projected wit
 intrinsics into the frame's s× supersampled image (s = ``Frame.index_map_supersample``, 4): a
 surfel at pixel coordinates (u, v) falls in cell (⌊s(v + ½)⌋, ⌊s(u + ½)⌋), so depth pixel (i, j),
 whose centre is (u, v) = (j, i), owns exactly the s × s cells ``[s·i, s·i + s) × [s·j, s·j + s)``.
-Each cell keeps the surfel nearest the camera: a z-buffer built by a 64-bit ``atomic_min`` over
-the packed key ``bits(z) << 32 | id`` (positive f32 compare like their bit patterns), so the
-nearest wins and ties go to the smaller id; ``frame.index_map`` gets the id (−1 = empty).
+Each cell keeps the surfel nearest the camera: a 32-bit z-buffer ``atomic_min`` over ``bits(z)``
+(positive f32 compare like their bit patterns), then an ``atomic_min`` of the ids of the surfels
+whose ``bits(z)`` is the cell's, so the nearest wins and ties go to the smaller id;
+``frame.index_map`` gets the id (−1 = empty). (Two 32-bit passes, not one 64-bit pass over a packed
+``bits(z) << 32 | id``: the same result, and 20 MB less at 640×480 and s = 4.)
 
 Association (``fuse_and_collect_candidates``, first loop). A depth pixel with a complete surfel
 measurement (``valid == PIXEL_SURFEL``) in the foreground looks at the surfels of its s × s
@@ -140,7 +142,7 @@ STAT_NAMES = ("matched", "candidates", "occupied", "grazing", "appended", "uncov
 APPEND_CHUNK = 128
 
 # The empty z-buffer key (larger than any bits(z) << 32 | id with z a finite positive f32).
-_EMPTY_KEY = 0x7FFFFFFFFFFFFFFF
+_EMPTY_BITS = 0x7FFFFFFF       # above every positive finite f32's bit pattern; also the empty id
 
 # Append modes of the one append kernel.
 _MODE_FIRST_FRAME = 0
@@ -414,7 +416,8 @@ class SurfelFuser:
 
     Fields it owns (all scratch of the current frame, rewritten by the calls):
 
-    - ``depth_key`` (s·H, s·W) i64: the z-buffer keys bits(z) << 32 | id of the index map;
+    - ``depth_bits`` (s·H, s·W) i32: the z-buffer of the index map, bits(z) of the nearest
+      surfel (z metres, > 0), ``_EMPTY_BITS`` where none;
     - ``match`` (H, W) i32: the surfel fused with each pixel, −1 none (pre-compaction ids);
     - ``pixel_status`` (H, W) i32: ``PIX_*``, what became of each pixel;
     - ``keep`` (surfel capacity,) i32: the removal's keep flags;
@@ -431,7 +434,7 @@ class SurfelFuser:
         self.options = (options or FusionOptions()).validate()
         h, w, s = frame.height, frame.width, frame.index_map_supersample
         self.n_pixels = h * w
-        self.depth_key = ti.field(ti.i64, shape=(s * h, s * w))
+        self.depth_bits = ti.field(ti.i32, shape=(s * h, s * w))
         self.match = ti.field(ti.i32, shape=(h, w))
         self.pixel_status = ti.field(ti.i32, shape=(h, w))
         self.keep = ti.field(ti.i32, shape=surfels.capacity)
@@ -653,24 +656,28 @@ class SurfelFuser:
 
     @ti.kernel
     def _kernel_render(self):
-        """The z-buffer of the live surfels into depth_key, decoded into frame.index_map."""
+        """The z-buffer of the live surfels into depth_bits, then their ids into frame.index_map."""
         s = self.surfels
         f = self.frame
-        for I in ti.grouped(self.depth_key):
-            self.depth_key[I] = ti.i64(_EMPTY_KEY)
+        for I in ti.grouped(self.depth_bits):
+            self.depth_bits[I] = _EMPTY_BITS
+            f.index_map[I] = _EMPTY_BITS
         for i in range(ti.min(s.count[None], s.capacity)):
             if i < s.count[None]:
                 p = _func_xyz(s.live_pos_conf[i])
                 cell = self._func_cell(p)
                 if cell[0] >= 0:
-                    key = (ti.cast(ti.bit_cast(p[2], ti.i32), ti.i64) << 32) | ti.cast(i, ti.i64)
-                    ti.atomic_min(self.depth_key[cell[0], cell[1]], key)
+                    ti.atomic_min(self.depth_bits[cell[0], cell[1]], ti.bit_cast(p[2], ti.i32))
+        for i in range(ti.min(s.count[None], s.capacity)):
+            if i < s.count[None]:
+                p = _func_xyz(s.live_pos_conf[i])
+                cell = self._func_cell(p)
+                if cell[0] >= 0:
+                    if ti.bit_cast(p[2], ti.i32) == self.depth_bits[cell[0], cell[1]]:
+                        ti.atomic_min(f.index_map[cell[0], cell[1]], i)
         for I in ti.grouped(f.index_map):
-            key = self.depth_key[I]
-            idx = -1
-            if key != ti.i64(_EMPTY_KEY):
-                idx = ti.cast(key - ((key >> 32) << 32), ti.i32)
-            f.index_map[I] = idx
+            if f.index_map[I] == _EMPTY_BITS:
+                f.index_map[I] = -1
 
     @ti.kernel
     def _kernel_fuse(self, t: ti.i32, depth_threshold: ti.f32, normal_threshold: ti.f32, w_meas: ti.f32,

@@ -51,8 +51,8 @@ import logging
 import math
 
 import taichi as ti
+from tifusion.fields import sparse
 from tifusion.fields.oriented import data_oriented
-
 from tifusion.fields.graph import (DQ_IDENTITY, NODE_NEIGHBOURS, VOXEL_ACCEPTED, VOXEL_REJECTED,
                                    VOXEL_UNDECIDED)
 
@@ -451,7 +451,7 @@ class GraphBuilder:
         for I in ti.grouped(g.voxel_snode):
             ti.deactivate(g.voxel_snode, I)
         for Bk in ti.grouped(g.voxel_block_snode):
-            g._voxel_claim[Bk] = 0
+            sparse.ti_clear_claim(g._voxel_claim, Bk, NV // B)
             ti.deactivate(g.voxel_block_snode, Bk)
 
         # 2. Runtime scalars.
@@ -497,7 +497,7 @@ class GraphBuilder:
                 if (v >= 0).all() and (v < NV).all():
                     self._voxel[i] = v
                     b = v // B
-                    if ti.atomic_or(g._voxel_claim[b], 1) == 0:
+                    if sparse.ti_claim_block(g._voxel_claim, b, NV // B) == 1:
                         ti.activate(g.voxel_block_snode, b)
                 else:
                     self._source[i] = 0

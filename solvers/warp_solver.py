@@ -432,9 +432,12 @@ class WarpSolver:
         self.data_residual = ti.field(ti.f32, shape=s_cap)
         #: (surfel cap,) f32, unitless: IRLS weight (σ²/(r² + σ²))²; valid where data_pixel ≥ 0.
         self.data_weight = ti.field(ti.f32, shape=s_cap)
-        #: (surfel cap, K_NODES) vec6 f32: ∂r/∂ξ of slot k's node (metres per radian on ω,
-        #: unitless on v), 0 for padding; valid where data_pixel ≥ 0.
-        self.data_jacobian = ti.Vector.field(6, ti.f32, shape=(s_cap, K_NODES), layout=ti.Layout.SOA)
+        #: (surfel cap,) vec6 f32: g = (ṽ × n_u, n_u), the residual's gradient w.r.t. the effective
+        #: twist of the surfel's normalised blend (metres on ω, unitless on v); valid where
+        #: data_pixel ≥ 0. Slot k's Jacobian ∂r/∂ξ_k = s_k w_k A(Q, q̂_k)ᵀ g is recomputed from it
+        #: where needed (``ti_blend_twist_pullback``): 24 bytes a surfel instead of the 96 of the
+        #: four Jacobians (36 MB at the default capacity).
+        self.data_gradient = ti.Vector.field(6, ti.f32, shape=s_cap, layout=ti.Layout.SOA)
 
         # ---- energies and counts of the last linearisation (0-D) -----------------------------
         #: f32, metres²: E_data = Σ ψ_σ(r) and E_reg = Σ ‖r_ij‖² (without the λ weights).
@@ -562,13 +565,12 @@ class WarpSolver:
                                 self.data_weight[i] = w
                                 c = v.cross(m)
                                 g = ti.Vector([c[0], c[1], c[2], m[0], m[1], m[2]])
-                                for k in ti.static(range(K_NODES)):
-                                    J = ti.Vector([0.0] * 6)
-                                    if idx[k] >= 0:
-                                        J = sw[k] * ti_blend_twist_pullback(Q, G.dq[idx[k]], g)
-                                        if assemble != 0:
+                                self.data_gradient[i] = g
+                                if assemble != 0:
+                                    for k in ti.static(range(K_NODES)):
+                                        if idx[k] >= 0:
+                                            J = sw[k] * ti_blend_twist_pullback(Q, G.dq[idx[k]], g)
                                             self.rhs[idx[k]] += (-lam * w * r) * J
-                                    self.data_jacobian[i, k] = J
                 self.data_pixel[i] = pix
             if n_acc > 0:
                 self.energy_data[None] += e_acc
@@ -593,8 +595,20 @@ class WarpSolver:
                     if k == sb:
                         kb = idx[k]
                 if ka >= 0 and kb >= 0:
-                    M = (lam * self.data_weight[i]) * self.data_jacobian[i, sa].outer_product(
-                        self.data_jacobian[i, sb])
+                    # The slots' Jacobians again from the stored gradient (same inputs and code as
+                    # the first loop; the graph is not written in between).
+                    Q, sw = self._func_signed_blend(idx, S.node_weights[i])
+                    swa = 0.0
+                    swb = 0.0
+                    for k in ti.static(range(K_NODES)):
+                        if k == sa:
+                            swa = sw[k]
+                        if k == sb:
+                            swb = sw[k]
+                    g = self.data_gradient[i]
+                    Ja = swa * ti_blend_twist_pullback(Q, G.dq[ka], g)
+                    Jb = swb * ti_blend_twist_pullback(Q, G.dq[kb], g)
+                    M = (lam * self.data_weight[i]) * Ja.outer_product(Jb)
                     if sa != sb and ka == kb:
                         M += M.transpose()          # two slots of one node: both cross terms
                     self.matrix.add_block(ka, kb, M)
@@ -931,7 +945,33 @@ class WarpSolver:
                 "node_ids": self.surfels.node_ids.to_numpy()[:n][sel].astype(np.int64),
                 "residual": self.data_residual.to_numpy()[:n][sel].astype(np.float64),
                 "weight": self.data_weight.to_numpy()[:n][sel].astype(np.float64),
-                "jacobian": self.data_jacobian.to_numpy()[:n][sel].astype(np.float64)}
+                "jacobian": self._data_jacobians(sel)}
+
+    def _data_jacobians(self, rows: np.ndarray) -> np.ndarray:
+        """∂r/∂ξ_k of the given data rows (m,), (m, 4, 6) float64: the last linearisation's
+        gradients through the blend at the graph's current transforms — the linearisation's own
+        right after ``linearize`` (one launch; the device code the solver assembles with)."""
+        rows = np.ascontiguousarray(rows, dtype=np.int32)
+        out = np.zeros((max(len(rows), 1), K_NODES * 6), np.float32)
+        if len(rows):
+            self._kernel_data_jacobians(rows, out, len(rows))
+        return out[:len(rows)].reshape(-1, K_NODES, 6).astype(np.float64)
+
+    @ti.kernel
+    def _kernel_data_jacobians(self, rows: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                               out: ti.types.ndarray(dtype=ti.f32, ndim=2), m: ti.i32):
+        S = self.surfels
+        G = self.graph
+        for t in range(m):
+            i = rows[t]
+            idx = S.node_ids[i]
+            Q, sw = self._func_signed_blend(idx, S.node_weights[i])
+            g = self.data_gradient[i]
+            for k in ti.static(range(K_NODES)):
+                if idx[k] >= 0:
+                    J = sw[k] * ti_blend_twist_pullback(Q, G.dq[idx[k]], g)
+                    for c in ti.static(range(6)):
+                        out[t, k * 6 + c] = J[c]
 
     def reg_rows(self) -> dict:
         """The regularisation edges at the current transforms (one launch, host reads), one row per

@@ -112,3 +112,40 @@ def test_reserve_tops_up_to_the_count_asked():
     sparse.release(g)
     sparse.reserve(TOPUP_LAYOUT, 2, 2, copies=2)         # the released one counts
     assert sparse.reserved(TOPUP_LAYOUT, 2, 2) == 2
+
+
+@ti.kernel
+def _claim_all(claims: ti.template(), blocks: ti.types.ndarray(dtype=ti.i32, ndim=2),
+               won: ti.types.ndarray(dtype=ti.i32, ndim=1), nb: ti.i32):
+    for t in range(blocks.shape[0]):
+        b = ti.Vector([blocks[t, 0], blocks[t, 1], blocks[t, 2]])
+        won[t] = sparse.ti_claim_block(claims, b, nb)
+
+
+@ti.kernel
+def _clear_listed(claims: ti.template(), blocks: ti.types.ndarray(dtype=ti.i32, ndim=2), nb: ti.i32):
+    for t in range(blocks.shape[0]):
+        sparse.ti_clear_claim(claims, ti.Vector([blocks[t, 0], blocks[t, 1], blocks[t, 2]]), nb)
+
+
+def test_block_claims_one_winner_per_block_and_clear(rng_seed):
+    """Many threads claiming repeated blocks: exactly one winner per distinct block (numpy's
+    unique), bits = the blocks' linear indices; clearing the claimed blocks' words zeroes all."""
+    nb = 12
+    claims = sparse.claim_field(nb)
+    assert claims.shape == (-(-nb ** 3 // 32),)
+    rng = np.random.default_rng(rng_seed)
+    distinct = rng.choice(nb ** 3, size=300, replace=False)
+    lin = rng.choice(distinct, size=5000)
+    blocks = np.stack([lin // (nb * nb), lin // nb % nb, lin % nb], 1).astype(np.int32)
+    won = np.zeros(len(lin), np.int32)
+    _claim_all(claims, blocks, won, nb)
+    winners = lin[won == 1]
+    assert len(winners) == len(np.unique(lin)) and set(winners) == set(lin)
+    bits = np.unpackbits(claims.to_numpy().view(np.uint8), bitorder="little")
+    assert set(np.nonzero(bits)[0]) == set(lin)
+    again = np.zeros(len(lin), np.int32)
+    _claim_all(claims, blocks, again, nb)
+    assert again.sum() == 0
+    _clear_listed(claims, blocks[won == 1], nb)
+    assert not claims.to_numpy().any()
