@@ -174,9 +174,7 @@ class Surfels:
         self.last_removed = ti.field(ti.i32, shape=())       # rows the last compact removed
 
         # ---- scratch shared by the KNN passes over surfels ---------------------------------
-        # BodyKNN queries take vec3 positions and write distances and a flag: these hold them.
-        #: (cap,) vec3 f32, metres: positions staged for a KNN query (stage_positions).
-        self.scratch_pos = self._vec(3, ti.f32)
+        # BodyKNN queries read ref_pos_conf's xyz in place and write distances and a flag here.
         #: (cap,) vec4 f32, metres: KNN distances; (cap,) i32: KNN flag output.
         self.scratch_dist = self._vec(4, ti.f32)
         self.scratch_flag = ti.field(ti.i32, shape=cap)
@@ -350,26 +348,6 @@ class Surfels:
                         self._per_surfel[k][j] = self._shadow[k][t]
         self.last_removed[None] = self.count[None] - self._new_count[None]
         self.count[None] = self._new_count[None]
-
-    # ------------------------------------------------------------------ KNN staging
-
-    def stage_positions(self, which: str, start: int, count: int) -> None:
-        """Copy the xyz of ``ref_pos_conf`` (which="ref") or ``live_pos_conf`` ("live") of rows
-        ``start..start+count-1`` into ``scratch_pos`` (the vec3 query field of a BodyKNN)."""
-        if which not in ("ref", "live"):
-            raise ValueError(f"Surfels.stage_positions: which must be 'ref' or 'live', not {which!r}")
-        self._check_range("stage_positions", start, count)
-        if count:
-            self._kernel_stage_positions(1 if which == "live" else 0, int(start), int(count))
-
-    @ti.kernel
-    def _kernel_stage_positions(self, live: ti.i32, start: ti.i32, count: ti.i32):
-        for i in range(self.capacity):
-            if start <= i and i < start + count:
-                p = self.ref_pos_conf[i]
-                if live != 0:
-                    p = self.live_pos_conf[i]
-                self.scratch_pos[i] = ti.Vector([p[0], p[1], p[2]])
 
     def _check_range(self, what, start, count):
         if start < 0 or count < 0 or start + count > self.capacity:

@@ -408,24 +408,22 @@ class BodyBinder:
 
     def classify_and_bind(self, start: int = 0, count: int | None = None) -> None:
         """4 nearest posed body vertices, weights, surface distance and on-body flag of surfel
-        rows ``start..start+count-1`` (default: to the live count, a host read). Three launches
-        (``exhaustive``: the vertex scan), else three plus the KNN grid's build; clobbers the
-        surfels' ``scratch_*`` fields."""
+        rows ``start..start+count-1`` (default: to the live count, a host read). Two launches
+        (``exhaustive``: the vertex scan), else two plus the KNN grid's build; clobbers the
+        surfels' ``scratch_*`` fields. The reference positions are queried in place."""
         start, count = self._surfel_range(start, count)
         opt = self.options.validate()
         s = self.surfels
         if self.exhaustive and self.knn.scan_fits(count):
             if count == 0:
                 return
-            s.stage_positions("ref", start, count)
-            self.knn.query_range_scan(self.body.vertices, self.num_vertices, s.scratch_pos, start, count, s.body_ids,
+            self.knn.query_range_scan(self.body.vertices, self.num_vertices, s.ref_pos_conf, start, count, s.body_ids,
                                       s.body_weights, s.scratch_dist, s.scratch_flag)
         else:
             self.knn.build(self.body.vertices, self.num_vertices)
             if count == 0:
                 return
-            s.stage_positions("ref", start, count)
-            self.knn.query_range(s.scratch_pos, start, count, s.body_ids, s.body_weights, s.scratch_dist,
+            self.knn.query_range(s.ref_pos_conf, start, count, s.body_ids, s.body_weights, s.scratch_dist,
                                  s.scratch_flag)
         self._kernel_classify(start, count, float(opt.on_body_threshold))
 

@@ -411,16 +411,14 @@ class GraphBuilder:
     def update_surfel_nodes(self, start: int = 0, count: int | None = None) -> None:
         """4 nearest nodes and Gaussian weights of surfel rows ``start..start+count-1``.
 
-        Three launches: stage the reference positions as vec3 (BodyKNN's query type; the
-        surfels keep vec4 records), the exact KNN, then the weights. Clobbers the surfels'
-        ``scratch_*`` fields.
+        Two launches: the exact KNN of the reference positions (read in place from their vec4
+        records), then the weights. Clobbers the surfels' ``scratch_*`` fields.
         """
         start, count = self._surfel_range(start, count)
         if count == 0:
             return
         s = self.surfels
-        s.stage_positions("ref", start, count)
-        self.knn.query_range(s.scratch_pos, start, count, s.node_ids, s.node_weights, s.scratch_dist,
+        self.knn.query_range(s.ref_pos_conf, start, count, s.node_ids, s.node_weights, s.scratch_dist,
                              s.scratch_flag)
         self._kernel_node_weights(start, count)
 

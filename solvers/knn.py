@@ -157,6 +157,14 @@ def _check_rows(what: str, queries, start, count, outputs) -> tuple:
 
 
 @ti.func
+def _func_query(queries: ti.template(), i):
+    """Query i's position (3,) metres: a vec3 field's row, or the xyz of a vec4 row (the surfels'
+    position + confidence records are queried in place, not copied)."""
+    v = queries[i]
+    return ti.Vector([v[0], v[1], v[2]])
+
+
+@ti.func
 def _func_before(d2_a, i_a, d2_b, i_b):
     """True when candidate (d2_a, i_a) ranks before (d2_b, i_b): nearer, or as near and smaller index."""
     return (d2_a < d2_b) or (d2_a == d2_b and i_a < i_b)
@@ -359,7 +367,8 @@ class BodyKNN:
 
     def query(self, queries: ti.Field, m: int, indices: ti.Field, weights: ti.Field,
               distances: ti.Field, on_body: ti.Field) -> None:
-        """KNN of ``queries[0:m]`` (vec3 f32 field, metres) into rows 0..m-1 of the outputs."""
+        """KNN of ``queries[0:m]`` (vec3 f32 field, metres; or vec4 whose xyz are used) into rows
+        0..m-1 of the outputs."""
         self.query_range(queries, 0, m, indices, weights, distances, on_body)
 
     def query_range(self, queries: ti.Field, start: int, count: int, indices: ti.Field,
@@ -490,7 +499,7 @@ class BodyKNN:
         for t in range(count * n_chunks):
             c = t // count
             qi = t - c * count
-            q = queries[start + qi]
+            q = _func_query(queries, start + qi)
             best_d2 = ti.Vector([max_d2] * K_NEIGHBOURS, dt=ti.f32)
             best_i = ti.Vector([-1] * K_NEIGHBOURS, dt=ti.i32)
             for j in range(c * CH, ti.min(c * CH + CH, n)):
@@ -523,7 +532,7 @@ class BodyKNN:
         """
         for i in range(queries.shape[0]):
             if start <= i and i < start + count:
-                q = queries[i]
+                q = _func_query(queries, i)
                 best_d2 = ti.Vector([max_d2] * K_NEIGHBOURS, dt=ti.f32)
                 best_i = ti.Vector([-1] * K_NEIGHBOURS, dt=ti.i32)
                 state, cc, side, outside = self._func_setup(q, max_rings, max_d2)
@@ -541,7 +550,7 @@ class BodyKNN:
         for t in range(self.split_d2.shape[0]):
             j = t // n_near
             if j < count:
-                q = queries[start + j]
+                q = _func_query(queries, start + j)
                 best_d2 = ti.Vector([max_d2] * K_NEIGHBOURS, dt=ti.f32)
                 best_i = ti.Vector([-1] * K_NEIGHBOURS, dt=ti.i32)
                 state, cc, side, outside = self._func_setup(q, max_rings, max_d2)
@@ -554,7 +563,7 @@ class BodyKNN:
         for j in range(self.cell_parallel_capacity):
             if j < count:
                 i = start + j
-                q = queries[i]
+                q = _func_query(queries, i)
                 best_d2 = ti.Vector([max_d2] * K_NEIGHBOURS, dt=ti.f32)
                 best_i = ti.Vector([-1] * K_NEIGHBOURS, dt=ti.i32)
                 state, cc, side, outside = self._func_setup(q, max_rings, max_d2)

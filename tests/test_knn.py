@@ -282,6 +282,34 @@ def test_query_range_matches_full_and_leaves_rest(rig, kernel, rng_seed):
         rig["knn"].query_range(rig["queries"], QUERY_CAP - 10, 11, *out.fields())
 
 
+def test_vec4_queries_use_their_xyz(rig, kernel, rng_seed):
+    """A vec4 query field (the surfels' position + confidence records, queried in place): the
+    results of the vec3 query of the same xyz on a row range, for the grid kernels and the scan."""
+    rng = np.random.default_rng(rng_seed + 11)
+    p = sphere_points(6890, radius=0.4)
+    q = sphere_shell_queries(3000, rng, 0.4, -0.05, 0.2)
+    full = run(rig, p, q, opts(kernel))
+    q4 = ti.Vector.field(4, ti.f32, shape=QUERY_CAP, layout=ti.Layout.SOA)
+    arr = np.zeros((QUERY_CAP, 4), np.float32)
+    arr[:len(q), :3] = q
+    arr[:, 3] = rng.uniform(-5.0, 5.0, QUERY_CAP)          # the confidence: must be ignored
+    q4.from_numpy(arr)
+    knn, out = rig["knn"], rig["out"]
+    start, count = 200, 2000
+    for scan in (False, True):
+        out.from_numpy(_sentinel(3000))
+        if scan:
+            knn.query_range_scan(rig["points"], len(p), q4, start, count, *out.fields())
+        else:
+            knn.query_range(q4, start, count, *out.fields())
+        got = out.to_numpy(3000)
+        for key in ("idx", "on_body"):
+            np.testing.assert_array_equal(got[key][start:start + count], full[key][start:start + count])
+        for key in ("weights", "dist"):
+            np.testing.assert_allclose(got[key][start:start + count], full[key][start:start + count],
+                                       rtol=1e-6, atol=1e-7)
+
+
 @pytest.mark.parametrize("max_distance", [None, 0.05])
 def test_scan_matches_grid_and_reference(rig, rng_seed, max_distance):
     """The exhaustive scan (the GPU binder's per-frame path): the grid query's results on a row

@@ -319,19 +319,6 @@ def test_compact_stable(small, keep, pattern, rng_seed):
     assert_rows_equal(got, select(rows, flags))
 
 
-def test_stage_positions(small, rng_seed):
-    rows = random_rows(np.random.default_rng(rng_seed + 6), 300)
-    small.from_numpy(rows)
-    small.stage_positions("ref", 0, 300)
-    small.stage_positions("live", 100, 50)
-    staged = small.scratch_pos.to_numpy()
-    want = rows["ref_pos_conf"][:, :3].copy()
-    want[100:150] = rows["live_pos_conf"][100:150, :3]
-    np.testing.assert_array_equal(staged[:300], want)
-    with pytest.raises(ValueError):
-        small.stage_positions("ref", 990, 20)
-
-
 # ---------------------------------------------------------------------------- graph container
 
 
