@@ -123,7 +123,8 @@ class PointHashGrid:
         must not be used afterwards."""
         sparse.release(self._sparse)
 
-    def __init__(self, capacity: int, cells_per_axis: int = 256, block_size: int = BLOCK_SIZE):
+    def __init__(self, capacity: int, cells_per_axis: int = 256, block_size: int = BLOCK_SIZE,
+                 shared: str | None = None):
         _require_taichi()
         if capacity < 1:
             raise ValueError(f"PointHashGrid: capacity must be >= 1, not {capacity}")
@@ -140,7 +141,14 @@ class PointHashGrid:
         # cell_count: i32, points in the cell. cell_start: i32, first slot of the cell's range in
         # sorted_index / sorted_position. Both 0 (and inactive) for empty cells.
         # A tree of its own with low SNode ids (tifusion.fields.sparse; PointHashGrid.reserve).
-        grid = sparse.cells(CELL_MEMBERS, self.cells_per_axis // self.block_size, self.block_size)
+        # ``shared``: the cells of the grids constructed with the same name (and layout) are one
+        # tree (tifusion.fields.sparse.shared): each build takes them over, and a grid whose cells
+        # another has rebuilt since refuses to be read until it is built again.
+        nb = self.cells_per_axis // self.block_size
+        if shared is None:
+            grid = sparse.cells(CELL_MEMBERS, nb, self.block_size)
+        else:
+            grid = sparse.shared(CELL_MEMBERS, nb, self.block_size, shared)
         self._sparse = grid
         self.cell_count = grid["cell_count"]
         self.cell_start = grid["cell_start"]
@@ -169,10 +177,12 @@ class PointHashGrid:
         self._fill = ti.field(ti.i32, shape=())                 # scratch: range allocator
         # scratch: _block_claim, (cells_per_axis / block_size)³ bits (u32 words,
         # sparse.claim_field), set while a build has claimed the block's activation (cleared with
-        # the blocks at the next build).
-        nb = self.cells_per_axis // self.block_size
+        # the blocks at the next build). They go with the tree's active blocks, so they are the
+        # tree's: every grid on these cells uses the same bits.
         self._blocks_per_axis = nb
-        self._block_claim = sparse.claim_field(nb)
+        if grid.claims is None:
+            grid.claims = sparse.claim_field(nb)
+        self._block_claim = grid.claims
         # scratch: bounding box as order-preserving i32 keys of the f32 coordinates
         self._bbox_key_lo = ti.Vector.field(3, ti.i32, shape=())
         self._bbox_key_hi = ti.Vector.field(3, ti.i32, shape=())
@@ -199,6 +209,7 @@ class PointHashGrid:
                 raise ValueError(f"PointHashGrid.build: cell_size must be a positive finite number, not {cell_size}")
             requested = float(cell_size)
         self._kernel_build(points, count, requested)
+        self._sparse.owner = self
         if log.isEnabledFor(logging.DEBUG) and self.cell_size_enlarged[None]:
             log.debug("PointHashGrid: the points' extent does not fit %d cells of %.6g m; cell size "
                       "enlarged to %.6g m", self.cells_per_axis, self.cell_size_requested[None],
@@ -318,6 +329,18 @@ class PointHashGrid:
             self.cell_start[c] = ranges[k, 0]
             self.cell_count[c] = ranges[k, 1]
 
+    @property
+    def shared(self) -> str | None:
+        """The name of the cells this grid shares with others (None: its own)."""
+        return self._sparse.shared
+
+    def require_current(self, what: str) -> None:
+        """Refuse (RuntimeError naming ``what``) to read a shared grid whose cells another grid
+        has rebuilt since this one wrote them. No device access."""
+        if self._sparse.shared is not None and self._sparse.owner is not self:
+            raise RuntimeError(f"{what}: the point grid's cells (shared as {self._sparse.shared!r}) "
+                               f"were rebuilt by another user since this grid's build; build it again first")
+
     def to_numpy(self) -> dict:
         """The grid's state as numpy, sliced to the live count (tests, debugging, from_numpy).
 
@@ -327,6 +350,7 @@ class PointHashGrid:
         ``sorted_position`` (count, 3) f32 m, ``cells`` (C, 3) i32 active cell coordinates and
         ``cell_start``/``cell_count`` (C,) i32 their ranges, ordered by ``cell_start``.
         """
+        self.require_current("PointHashGrid.to_numpy")
         n = int(self.count[None])
         n_cells = int(self.n_cells[None])
         cells = np.zeros((max(n_cells, 1), 3), dtype=np.int32)
@@ -364,6 +388,7 @@ class PointHashGrid:
         if int(ranges[:, 1].sum()) != n:
             raise ValueError("PointHashGrid.from_numpy: cell counts do not add up to count")
         self._kernel_import_cells(cells, ranges)
+        self._sparse.owner = self
         index = np.zeros(self.capacity, dtype=np.int32)
         index[:n] = d["sorted_index"]
         position = np.zeros((self.capacity, 3), dtype=np.float32)

@@ -26,14 +26,18 @@ from taichi.lang import impl
 #: must have a smaller id.
 MAX_SNODE_ID = 1024
 
-_state = {"runtime": None, "free": {}}
+_state = {"runtime": None, "free": {}, "shared": {}}
 
 
 class SparseCells:
     """One ``pointer(ti.ijk, blocks) → bitmasked(ti.ijk, block)`` grid and its member fields.
 
     ``block_snode``, ``cell_snode``: the two SNodes; ``fields``: name → the field placed in each
-    cell (``ti.field`` or ``ti.Vector.field``); ``ids``: the tree's SNode ids.
+    cell (``ti.field`` or ``ti.Vector.field``); ``ids``: the tree's SNode ids. Host-side
+    bookkeeping of its users: ``claims``, the block-claim bits that go with the tree's active
+    blocks (``claim_field``; made by the first user that needs them); ``shared``, the name of a
+    grid that ``shared`` hands to several users (None: one owner); ``owner``, the user whose
+    contents the cells hold (set by that user when it writes them).
     """
 
     def __init__(self, block_snode, cell_snode, fields, ids, key=None):
@@ -42,6 +46,9 @@ class SparseCells:
         self.fields = fields
         self.ids = ids
         self.key = key
+        self.claims = None
+        self.shared = None
+        self.owner = None
 
     def __getitem__(self, name):
         return self.fields[name]
@@ -52,7 +59,13 @@ def _free_lists():
     if _state["runtime"] is not rt:              # a new (or reset) Taichi runtime
         _state["runtime"] = rt
         _state["free"] = {}
+        _state["shared"] = {}
     return _state["free"]
+
+
+def _shared_table():
+    _free_lists()
+    return _state["shared"]
 
 
 def _key(members, blocks, block):
@@ -119,6 +132,23 @@ def cells(members, blocks: int, block: int) -> SparseCells:
     return _build(members, blocks, block)
 
 
+def shared(members, blocks: int, block: int, name: str) -> SparseCells:
+    """The one grid of this layout that every call naming ``name`` gets, in this runtime (taken
+    like ``cells`` at the first call). For users that each rewrite the whole grid before they
+    read it, never holding contents across another user's turn: one sparse tree, and the memory
+    Taichi's runtime keeps for it (its node and element lists, tens of MB of the CUDA pool),
+    instead of one per user. A user marks the grid as its own when it writes it (``owner``) and
+    checks that it still is before it reads (``tifusion.fields.hashgrid.PointHashGrid``)."""
+    table = _shared_table()
+    key = (str(name), _key(members, blocks, block))
+    grid = table.get(key)
+    if grid is None:
+        grid = cells(members, blocks, block)
+        grid.shared = str(name)
+        table[key] = grid
+    return grid
+
+
 def reserved(members, blocks: int, block: int) -> int:
     """Grids of this layout reserved and not yet taken."""
     return len(_free_lists().get(_key(members, blocks, block), []))
@@ -126,7 +156,11 @@ def reserved(members, blocks: int, block: int) -> int:
 
 def release(grid: SparseCells) -> None:
     """Hand a grid back for a later ``cells`` call with its layout (its owner must not use it
-    again; the next owner finds it as it was left: every user clears it before each build)."""
+    again; the next owner finds it as it was left: every user clears it before each build).
+    A shared grid stays its name's (``shared``): releasing it does nothing."""
+    if grid.shared is not None:
+        return
+    grid.owner = None
     free = _free_lists().setdefault(grid.key, [])
     if all(g is not grid for g in free):
         free.append(grid)

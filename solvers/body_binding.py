@@ -81,7 +81,7 @@ from taichi.lang import impl as _ti_impl
 from tifusion.fields.graph import NODE_NEIGHBOURS
 
 from .body_geodesic import GEODESIC_TABLE, GeodesicSampling, geodesic_sampling
-from .knn import BodyKNN, KNNOptions
+from .knn import BODY_SOLVERS_GRID, BodyKNN, KNNOptions
 
 
 @dataclasses.dataclass
@@ -341,7 +341,7 @@ class BodyBinder:
         self.num_vertices = n
         # Exact 4-NN of surfels among the posed body vertices (the thesis' 12.5 cm flag of BodyKNN
         # is overwritten by the surface-distance rule).
-        self.knn = BodyKNN(n, options=KNNOptions())
+        self.knn = BodyKNN(n, options=KNNOptions(), shared_grid=BODY_SOLVERS_GRID)
         #: bind a frame's appended surfels by an exhaustive scan of the body vertices (one launch,
         #: no grid build: a GPU's default) when they fit ``BodyKNN.scan_fits``, else by the grid;
         #: the same neighbours either way.

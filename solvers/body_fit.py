@@ -87,7 +87,7 @@ from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_wor
                              ti_lane_partial_sums, ti_masked_cholesky_solve, ti_tiled_normal_equations,
                              tiled_normal_equations_works, tiled_partials)
 from .geometry import ti_so3_left_jacobian
-from .knn import BodyKNN, KNNOutputs, KNNOptions, NearestPoint
+from .knn import BODY_SOLVERS_GRID, BodyKNN, KNNOutputs, KNNOptions, NearestPoint
 from .lbs import pose_from_vector, ti_pose_from_vector
 from .person_segmentation import PersonSegmenter, SegmentationOptions
 
@@ -513,7 +513,7 @@ class BodyFitter:
         self.kp_behind = ti.field(ti.f32, shape=25)
         self.kp_behind.from_numpy(np.array([KEYPOINT_DEPTH_BEHIND.get(b, 0.04) for b in range(25)], np.float32))
 
-        self.knn = BodyKNN(point_capacity=model.num_vertices, options=KNNOptions())
+        self.knn = BodyKNN(point_capacity=model.num_vertices, options=KNNOptions(), shared_grid=BODY_SOLVERS_GRID)
         self.knn_out = KNNOutputs(self.P_cap)
         #: the data → body rows' nearest vertex by an exhaustive scan (``NearestPoint``, no grid
         #: to build: the GPU's default) or by ``BodyKNN``'s grid (the CPU's); the same vertices.

@@ -63,7 +63,7 @@ from tifusion.fields.oriented import data_oriented
 
 from .dense_cholesky import (SOLVE_BLOCK, block_solve_available, block_solve_works, ti_block_masked_cholesky_solve,
                              ti_lane_partial_sums, ti_masked_cholesky_solve)
-from .knn import K_NEIGHBOURS, BodyKNN, KNNOptions, KNNOutputs
+from .knn import BODY_SOLVERS_GRID, K_NEIGHBOURS, BodyKNN, KNNOptions, KNNOutputs
 from .lbs import pose_from_vector
 
 #: Regulariser of the inverse-squared-distance interpolation weights, m²: (1 mm)². Surfels are
@@ -246,7 +246,7 @@ class BodyRefiner:
         # ---- surfel grid and the body-vertex neighbours ---------------------------------------
         #: (capacity,) vec3 f32: live surfel positions staged for the grid, metres.
         self.surfel_pos = ti.Vector.field(3, ti.f32, shape=cap, layout=ti.Layout.SOA)
-        self.knn = BodyKNN(point_capacity=cap, options=self._knn_options())
+        self.knn = BodyKNN(point_capacity=cap, options=self._knn_options(), shared_grid=BODY_SOLVERS_GRID)
         #: (N,) per body vertex: its 4 nearest live surfels (indices, weights, distances m, flag).
         self.nn = KNNOutputs(N)
 

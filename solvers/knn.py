@@ -38,6 +38,10 @@ from taichi.lang import impl as _ti_impl
 
 from tifusion.fields.hashgrid import BLOCK_SIZE as HASH_BLOCK_SIZE, PointHashGrid
 
+#: The ``shared_grid`` name of the body solvers' KNNs (first-frame fit, binding, refinement):
+#: each builds its grid right before its queries, so the three share one sparse tree.
+BODY_SOLVERS_GRID = "body-solvers"
+
 # Neighbours per query: fixed (the blend and the deformation terms use 4), a compile-time size.
 K_NEIGHBOURS = 4
 
@@ -307,9 +311,13 @@ class BodyKNN:
     """
 
     def __init__(self, point_capacity: int, options: "KNNOptions | None" = None,
-                 cells_per_axis: int = 256, block_size: int = HASH_BLOCK_SIZE, cell_parallel_capacity: int = 4096):
+                 cells_per_axis: int = 256, block_size: int = HASH_BLOCK_SIZE, cell_parallel_capacity: int = 4096,
+                 shared_grid: str | None = None):
         self.options = (options or KNNOptions()).validate()
-        self.grid = PointHashGrid(point_capacity, cells_per_axis=cells_per_axis, block_size=block_size)
+        #: ``shared_grid``: a name; the grids of the BodyKNNs given the same one share their sparse
+        #: cells (``PointHashGrid(shared=...)``), for users that build before every query.
+        self.grid = PointHashGrid(point_capacity, cells_per_axis=cells_per_axis, block_size=block_size,
+                                  shared=shared_grid)
         offsets, lower_bound, ring, ring_end = np_offset_table(MAX_RINGS)
         n = len(offsets)
         # Static search tables, (E,) with E = (2·MAX_RINGS + 1)³, in visiting order:
@@ -375,6 +383,7 @@ class BodyKNN:
                     weights: ti.Field, distances: ti.Field, on_body: ti.Field) -> None:
         """KNN of ``queries[start:start+count]`` into the same rows; other rows are not written."""
         start, count = _check_rows("query_range", queries, start, count, (indices, weights, distances, on_body))
+        self.grid.require_current("BodyKNN.query_range")
         if count == 0:
             return
         opt = self.options.validate()

@@ -19,6 +19,7 @@ def early_grids(taichi_runtime):
     sparse.reserve(RELEASE_LAYOUT, 2, 2)
     PointHashGrid.reserve(1, cells_per_axis=16, block_size=4)
     sparse.reserve(TOPUP_LAYOUT, 2, 2, copies=2)
+    PointHashGrid.reserve(1, cells_per_axis=32, block_size=4)      # the shared-grid test's
 
 
 def _many_snodes():
@@ -149,3 +150,42 @@ def test_block_claims_one_winner_per_block_and_clear(rng_seed):
     assert again.sum() == 0
     _clear_listed(claims, blocks[won == 1], nb)
     assert not claims.to_numpy().any()
+
+
+def _np_cell_counts(p, origin, h):
+    """{cell (3,) tuple: points} of points p (n, 3) for a grid at origin with cell edge h, float64."""
+    c = np.floor((p.astype(np.float64) - origin.astype(np.float64)) / float(h)).astype(np.int64)
+    keys, counts = np.unique(c, axis=0, return_counts=True)
+    return {tuple(k): int(n) for k, n in zip(keys, counts)}
+
+
+def _grid_cell_counts(d):
+    return {tuple(int(v) for v in c): int(n) for c, n in zip(d["cells"], d["cell_count"])}
+
+
+def test_shared_point_grids_take_turns(rng_seed):
+    """Grids built with one ``shared`` name use one sparse tree: each build takes it over (its
+    cells then hold exactly its points, against numpy's binning), a grid rebuilt over by another
+    refuses to be read until built again, and releasing a shared grid keeps it its name's."""
+    rng = np.random.default_rng(rng_seed + 30)
+    a = PointHashGrid(400, cells_per_axis=32, block_size=4, shared="turns")
+    b = PointHashGrid(250, cells_per_axis=32, block_size=4, shared="turns")
+    assert a.shared == "turns" and a.cell_count is b.cell_count and a._block_claim is b._block_claim
+    pa = rng.uniform(-0.3, 0.3, (400, 3)).astype(np.float32)
+    pb = rng.uniform(0.5, 1.4, (250, 3)).astype(np.float32) * np.float32([1.0, 0.5, 2.0])
+    fa = ti.Vector.field(3, ti.f32, shape=400)
+    fb = ti.Vector.field(3, ti.f32, shape=250)
+    fa.from_numpy(pa)
+    fb.from_numpy(pb)
+    for turn in range(2):
+        a.build(fa, 400, 0.05)
+        da = a.to_numpy()
+        assert _grid_cell_counts(da) == _np_cell_counts(pa, da["origin"], da["cell_size"])
+        b.build(fb, 250, 0.07)
+        with pytest.raises(RuntimeError, match="shared"):
+            a.to_numpy()
+        db = b.to_numpy()
+        assert _grid_cell_counts(db) == _np_cell_counts(pb, db["origin"], db["cell_size"])
+    b.release()
+    c = PointHashGrid(100, cells_per_axis=32, block_size=4, shared="turns")
+    assert c.cell_count is a.cell_count

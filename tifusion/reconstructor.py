@@ -114,11 +114,12 @@ class Reconstructor:
             cap = int(self.config.capacity.nodes)
             extra = (m, m * min(cap, self.model.num_vertices) + m)
         if body:
-            # The point grids of the graph builder and the three body solvers, created while SNode ids are low (see
-            # tifusion.fields.sparse: sparse grids past the first 1024 ids corrupt the runtime).
+            # The point grids of the graph builder and of the three body solvers (which share one,
+            # solvers.knn.BODY_SOLVERS_GRID), created while SNode ids are low (see tifusion.fields.sparse:
+            # sparse grids past the first 1024 ids corrupt the runtime).
             from .fields.hashgrid import PointHashGrid
 
-            PointHashGrid.reserve(4)
+            PointHashGrid.reserve(2)
         self.engine = SurfelFusion(self.config, intrinsics, profile=profile, solver_extra_rows=extra[0],
                                    solver_extra_pairs=extra[1])
         self._coupling = None
