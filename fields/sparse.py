@@ -193,8 +193,11 @@ def ti_claim_block(claims: ti.template(), b, blocks):
     """1 for the one caller that sets block ``b``'s (ivec3, block coordinates) claim bit, 0 for
     every other (``blocks``: blocks per axis)."""
     w, bit = _func_claim_slot(b, blocks)
-    old = ti.atomic_or(claims[w], bit)
-    return ti.select((old & bit) == ti.u32(0), 1, 0)
+    won = 0
+    if (claims[w] & bit) == ti.u32(0):       # a plain read first: most callers find it claimed
+        old = ti.atomic_or(claims[w], bit)
+        won = ti.select((old & bit) == ti.u32(0), 1, 0)
+    return won
 
 
 @ti.func
