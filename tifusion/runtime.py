@@ -24,8 +24,12 @@ def _cuda_available() -> bool:
 CUDA_STACK_BYTES = 128
 
 #: Taichi's CUDA memory pool (``ti.init(device_memory_GB=...)``), GB, unless the caller or
-#: ``TIFUSION_CUDA_POOL_GB`` gives another (see ``init``).
-CUDA_POOL_GB = 0.2
+#: ``TIFUSION_CUDA_POOL_GB`` gives another (see ``init``). What a ``Reconstructor`` takes from it is
+#: fixed by its sparse trees (Taichi's node and element lists, each pointer level's first chunk of
+#: 16 384 blocks), not by the scene: with the body solvers' shared point grid more than 0.08 GB
+#: (0.06 and 0.08 ran out in the first frame, H200), and the code before it, with two trees
+#: more, ran in 0.14 GB but not in 0.12 (H100), both 2026-12-25.
+CUDA_POOL_GB = 0.14
 
 
 #: Thread blocks per SM that Taichi's grid-stride loops are launched with on CUDA (its
@@ -109,7 +113,7 @@ def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None =
     (H100) of device memory that no kernel uses (``tifusion.fields.staging.cuda_stack_limit``).
 
     On CUDA Taichi reserves its memory pool, from which the sparse grids' blocks come, at start:
-    ``CUDA_POOL_GB`` (0.2 GB) unless ``device_memory_GB`` / ``device_memory_fraction`` is
+    ``CUDA_POOL_GB`` (0.14 GB) unless ``device_memory_GB`` / ``device_memory_fraction`` is
     passed or ``TIFUSION_CUDA_POOL_GB`` is set (Taichi's own default is 1 GB). A scene whose
     sparse grids outgrow it stops on a device-side assert (``tifusion`` says so in one line); raise it then. Grid-stride
     loops are launched with ``CUDA_BLOCKS_PER_SM`` blocks per SM (``saturating_grid_dim``) and
