@@ -235,6 +235,39 @@ def _func_quat_lt(p, x):
 
 
 @ti.func
+def ti_blend_pullback_terms(Q):
+    """(U, α, β) of a blend Q (8,) for ``ti_blend_pullback_with``: U (8,) the normalised blend,
+    α = 1/‖Q_r‖ and β = −Q_r·Q_d/‖Q_r‖³; all zero when ‖Q_r‖ ≤ DQ_NORM_EPS (no blend). Computed
+    once for a surfel, shared by its slots' pull-backs."""
+    r = ti_dq_real(Q)
+    d = ti_dq_dual(Q)
+    a2 = r.dot(r)
+    a = ti.sqrt(a2)
+    U = ti.Vector([0.0] * 8)
+    alpha = 0.0
+    beta = 0.0
+    if a > DQ_NORM_EPS:
+        U = ti_dq_normalize(Q)
+        alpha = 1.0 / a
+        beta = -r.dot(d) / (a2 * a)
+    return U, alpha, beta
+
+
+@ti.func
+def ti_blend_pullback_with(U, alpha, beta, q, g):
+    """``ti_blend_twist_pullback`` from the blend's ``ti_blend_pullback_terms`` (zero for a blend
+    without them: U = 0, α = β = 0)."""
+    D = ti_dq_mul(q, ti_dq_conj(U))
+    Dr = ti_dq_real(D)
+    Dd = ti_dq_dual(D)
+    gw = ti.Vector([g[0], g[1], g[2]])
+    gv = ti.Vector([g[3], g[4], g[5]])
+    jw = alpha * (_func_quat_lt(Dr, gw) + _func_quat_lt(Dd, gv)) + beta * _func_quat_lt(Dr, gv)
+    jv = alpha * _func_quat_lt(Dr, gv)
+    return ti.Vector([jw[0], jw[1], jw[2], jv[0], jv[1], jv[2]])
+
+
+@ti.func
 def ti_blend_twist_pullback(Q, q, g):
     """A(Q, q)ᵀ g (6,): how a blend's point residual with gradient g responds to one term's twist.
 
@@ -244,24 +277,8 @@ def ti_blend_twist_pullback(Q, q, g):
     U's effective twist per unit signed weight s_k w_k (module docstring); the data Jacobian
     of slot k is s_k w_k A(Q, q̂_k)ᵀ g. Zero when ‖Q_r‖ ≤ DQ_NORM_EPS (no blend).
     """
-    r = ti_dq_real(Q)
-    d = ti_dq_dual(Q)
-    a2 = r.dot(r)
-    a = ti.sqrt(a2)
-    out = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    if a > DQ_NORM_EPS:
-        U = ti_dq_normalize(Q)
-        alpha = 1.0 / a
-        beta = -r.dot(d) / (a2 * a)
-        D = ti_dq_mul(q, ti_dq_conj(U))
-        Dr = ti_dq_real(D)
-        Dd = ti_dq_dual(D)
-        gw = ti.Vector([g[0], g[1], g[2]])
-        gv = ti.Vector([g[3], g[4], g[5]])
-        jw = alpha * (_func_quat_lt(Dr, gw) + _func_quat_lt(Dd, gv)) + beta * _func_quat_lt(Dr, gv)
-        jv = alpha * _func_quat_lt(Dr, gv)
-        out = ti.Vector([jw[0], jw[1], jw[2], jv[0], jv[1], jv[2]])
-    return out
+    U, alpha, beta = ti_blend_pullback_terms(Q)
+    return ti_blend_pullback_with(U, alpha, beta, q, g)
 
 
 def _np_quat_lt(p, x):
@@ -567,9 +584,10 @@ class WarpSolver:
                                 g = ti.Vector([c[0], c[1], c[2], m[0], m[1], m[2]])
                                 self.data_gradient[i] = g
                                 if assemble != 0:
+                                    PU, pa, pb = ti_blend_pullback_terms(Q)
                                     for k in ti.static(range(K_NODES)):
                                         if idx[k] >= 0:
-                                            J = sw[k] * ti_blend_twist_pullback(Q, G.dq[idx[k]], g)
+                                            J = sw[k] * ti_blend_pullback_with(PU, pa, pb, G.dq[idx[k]], g)
                                             self.rhs[idx[k]] += (-lam * w * r) * J
                 self.data_pixel[i] = pix
             if n_acc > 0:
@@ -606,8 +624,9 @@ class WarpSolver:
                         if k == sb:
                             swb = sw[k]
                     g = self.data_gradient[i]
-                    Ja = swa * ti_blend_twist_pullback(Q, G.dq[ka], g)
-                    Jb = swb * ti_blend_twist_pullback(Q, G.dq[kb], g)
+                    PU, pa, pb = ti_blend_pullback_terms(Q)
+                    Ja = swa * ti_blend_pullback_with(PU, pa, pb, G.dq[ka], g)
+                    Jb = swb * ti_blend_pullback_with(PU, pa, pb, G.dq[kb], g)
                     M = (lam * self.data_weight[i]) * Ja.outer_product(Jb)
                     if sa != sb and ka == kb:
                         M += M.transpose()          # two slots of one node: both cross terms
@@ -967,9 +986,10 @@ class WarpSolver:
             idx = S.node_ids[i]
             Q, sw = self._func_signed_blend(idx, S.node_weights[i])
             g = self.data_gradient[i]
+            PU, pa, pb = ti_blend_pullback_terms(Q)
             for k in ti.static(range(K_NODES)):
                 if idx[k] >= 0:
-                    J = sw[k] * ti_blend_twist_pullback(Q, G.dq[idx[k]], g)
+                    J = sw[k] * ti_blend_pullback_with(PU, pa, pb, G.dq[idx[k]], g)
                     for c in ti.static(range(6)):
                         out[t, k * 6 + c] = J[c]
 
