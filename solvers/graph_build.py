@@ -40,7 +40,12 @@ them when the graph is empty: the first frame; only the uncovered ones afterward
 
 After nodes are added the node index (a ``PointHashGrid`` over the node positions, owned by a
 ``BodyKNN``) is rebuilt and every node's edges recomputed (``update_edges``): its 8 nearest other
-nodes closer than ``max_edge_length`` (20 cm), exact, by a ring search on that grid. Surfel →
+nodes closer than ``max_edge_length`` (20 cm), exact, ties to the smaller index — on the CPU by a
+ring search on that grid; on CUDA by a parallel scan (``edge_scan``): one thread per (node,
+chunk of the nodes) keeps the chunk's 8 nearest, one thread per node merges the chunks' lists.
+The ring search's time is its slowest thread's: a node with fewer than 8 others near it searches
+out to ``max_edge_length`` (~5000 grid cells at 20 cm and r_node cells), 0.3–0.6 ms on an H100
+for a graph of ~900 nodes; the scan gives the same 8 nodes in the same order. Surfel →
 node neighbours (``update_surfel_nodes``) are the exact 4 nearest nodes of a surfel row range
 from ``BodyKNN.query_range`` on the same grid, reweighted w_k = exp(−d_k²/(2 r_node²)),
 normalised.
@@ -55,6 +60,8 @@ from tifusion.fields import sparse
 from tifusion.fields.oriented import data_oriented
 from tifusion.fields.graph import (DQ_IDENTITY, NODE_NEIGHBOURS, VOXEL_ACCEPTED, VOXEL_REJECTED,
                                    VOXEL_UNDECIDED)
+
+from taichi.lang import impl as _ti_impl
 
 from .knn import BodyKNN, KNNOptions
 
@@ -77,6 +84,10 @@ _VOXEL_SLACK_REL = 4e-7
 _DQ_IDENTITY = [float(x) for x in DQ_IDENTITY]
 
 # Counters of the last sampling call (``GraphBuilder.stats``).
+#: Chunks of the nodes that the edge scan's threads split a node's search into (its scratch is
+#: the sampler's surfel-capacity ``_source``: fewer chunks where that is smaller).
+EDGE_SCAN_CHUNKS = 8
+
 STAT_NAMES = ("sources", "out_of_domain", "candidates", "rejected_by_existing", "cells_dropped",
               "accepted", "appended")
 _ST_SOURCES, _ST_OUT_OF_DOMAIN, _ST_CANDIDATES, _ST_REJECTED_EXISTING, _ST_CELLS_DROPPED, \
@@ -318,16 +329,27 @@ class GraphBuilder:
     ``update_edges`` and the kernels of ``update_surfel_nodes`` read nothing.
     """
 
-    def __init__(self, surfels, graph, options: "GraphBuildOptions | None" = None):
+    def __init__(self, surfels, graph, options: "GraphBuildOptions | None" = None,
+                 edge_scan: "bool | None" = None):
         self.surfels = surfels
         self.graph = graph
         self.options = (options or GraphBuildOptions()).validate()
+        #: node edges by the parallel scan (True) or the grid's ring search (False); None: the
+        #: scan on CUDA, the ring search elsewhere (module docstring). The same edges either way.
+        self.edge_scan = (_ti_impl.current_cfg().arch == ti.cuda) if edge_scan is None else bool(edge_scan)
         # Node index for every neighbour query: a PointHashGrid of the node positions inside a
         # BodyKNN (exact 4-NN of surfels → nodes); node edges and the coverage tests scan its grid.
         self.knn = BodyKNN(graph.capacity, options=KNNOptions())
         cap = surfels.capacity
-        #: (surfel cap,) i32: 1 when the surfel is a source of the current sampling call.
+        #: (surfel cap,) i32: 1 when the surfel is a source of the current sampling call; the
+        #: edge scan's per-(node, chunk) candidate lists between its two passes (scratch).
         self._source = ti.field(ti.i32, shape=cap)
+        #: chunks of the edge scan: as many as its scratch holds, at most EDGE_SCAN_CHUNKS. Its
+        #: candidate lists live in ``_source`` (free between sampling calls); where that holds
+        #: less than one chunk's (node capacity × 8 entries) the ring search is used instead.
+        per_chunk = graph.capacity * NODE_NEIGHBOURS
+        self.edge_chunks = max(1, min(EDGE_SCAN_CHUNKS, cap // per_chunk))
+        self.edge_scan = self.edge_scan and cap >= per_chunk
         #: (surfel cap,) ivec3 i32: the source's voxel (world coordinates, then local).
         self._voxel = ti.Vector.field(3, ti.i32, shape=cap, layout=ti.Layout.SOA)
         #: () f32, metres: spacing and coverage radii of the current call.
@@ -404,9 +426,19 @@ class GraphBuilder:
             self.update_surfel_nodes(start, count)
         return first, n
 
-    def update_edges(self) -> None:
-        """Every node's 8 nearest other nodes closer than ``max_edge_length`` (one launch)."""
-        self._kernel_node_edges(float(self.options.max_edge_length) ** 2)
+    def update_edges(self, chunks: int | None = None) -> None:
+        """Every node's 8 nearest other nodes closer than ``max_edge_length`` (one launch;
+        ``edge_scan`` picks the way, not the result). With the scan, ``chunks`` (1 to
+        ``edge_chunks``, default ``edge_chunks``) splits each node's search. Clobbers the
+        sampler's scratch."""
+        max_d2 = float(self.options.max_edge_length) ** 2
+        if self.edge_scan:
+            n_ch = self.edge_chunks if chunks is None else int(chunks)
+            if not 1 <= n_ch <= self.edge_chunks:
+                raise ValueError(f"GraphBuilder.update_edges: chunks must be 1..{self.edge_chunks}, not {chunks}")
+            self._kernel_node_edges_scan(max_d2, n_ch)
+        else:
+            self._kernel_node_edges(max_d2)
 
     def update_surfel_nodes(self, start: int = 0, count: int | None = None) -> None:
         """4 nearest nodes and Gaussian weights of surfel rows ``start..start+count-1``.
@@ -614,6 +646,66 @@ class GraphBuilder:
         for k in range(g.capacity):
             if k < g.count[None]:
                 g.neighbours[k] = _func_nearest_others(self.knn.grid, g.ref_pos[k], k, max_d2)
+
+    @ti.func
+    def _func_insert_edge(self, best_i, best_d2, j, d2):
+        """The sorted NODE_NEIGHBOURS-list (nearest first, ties by smaller index) with node j at
+        squared distance d2 in it when it beats the last entry (``ti_grid_nearest_k``'s rule)."""
+        K = ti.static(NODE_NEIGHBOURS)
+        if d2 < best_d2[K - 1] or (d2 == best_d2[K - 1] and j < best_i[K - 1]):
+            best_d2[K - 1] = d2
+            best_i[K - 1] = j
+            for w in ti.static(range(K - 1, 0, -1)):
+                if best_d2[w] < best_d2[w - 1] or (best_d2[w] == best_d2[w - 1] and best_i[w] < best_i[w - 1]):
+                    td, tj = best_d2[w], best_i[w]
+                    best_d2[w], best_i[w] = best_d2[w - 1], best_i[w - 1]
+                    best_d2[w - 1], best_i[w - 1] = td, tj
+        return best_i, best_d2
+
+    @ti.kernel
+    def _kernel_node_edges_scan(self, max_d2: ti.f32, n_chunks: ti.i32):
+        """``_kernel_node_edges`` by the parallel scan: thread (chunk c, node k) keeps the 8
+        nearest of nodes [c·L, (c+1)·L) other than k closer than sqrt(max_d2) (L = ⌈n / chunks⌉;
+        consecutive threads are consecutive nodes of one chunk, so a warp reads the same node);
+        then thread k merges its chunks' lists in chunk order, the distances
+        recomputed (the same float expression, so the same values). Lists in ``_source``."""
+        g = self.graph
+        K = ti.static(NODE_NEIGHBOURS)
+        MCH = ti.static(self.edge_chunks)
+        CAPN = ti.static(g.capacity)
+        for t in range(MCH * CAPN):
+            c = t // CAPN
+            k = t % CAPN
+            n = g.count[None]
+            NCH = n_chunks
+            L = (n + NCH - 1) // NCH
+            if c < NCH and k < n and c * L < n:
+                q = g.ref_pos[k]
+                best_d2 = ti.Vector([max_d2] * K, dt=ti.f32)
+                best_i = ti.Vector([-1] * K, dt=ti.i32)
+                for j in range(c * L, ti.min((c + 1) * L, n)):
+                    d = g.ref_pos[j] - q
+                    d2 = d.dot(d)
+                    if j != k and d2 < max_d2:
+                        best_i, best_d2 = self._func_insert_edge(best_i, best_d2, j, d2)
+                for w in ti.static(range(K)):
+                    self._source[(k * NCH + c) * K + w] = best_i[w]
+        for k in range(CAPN):
+            n = g.count[None]
+            if k < n:
+                NCH = n_chunks
+                L = (n + NCH - 1) // NCH
+                q = g.ref_pos[k]
+                best_d2 = ti.Vector([max_d2] * K, dt=ti.f32)
+                best_i = ti.Vector([-1] * K, dt=ti.i32)
+                for c in range(NCH):
+                    if c * L < n:
+                        for w in ti.static(range(K)):
+                            j = self._source[(k * NCH + c) * K + w]
+                            if j >= 0:
+                                d = g.ref_pos[j] - q
+                                best_i, best_d2 = self._func_insert_edge(best_i, best_d2, j, d.dot(d))
+                g.neighbours[k] = best_i
 
     @ti.kernel
     def _kernel_node_weights(self, start: ti.i32, count: ti.i32):

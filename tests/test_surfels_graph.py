@@ -698,3 +698,40 @@ def test_growth_blends_new_nodes_from_the_old_ones(rig, rng_seed, max_new):
     b.build_index()
     _kernel_node_init(init, g["ref_pos"][n0:].copy(), out)
     np.testing.assert_array_equal(out, got)
+
+
+def test_edge_scan_matches_the_ring_search(rng_seed):
+    """Node edges by the parallel scan (every chunk count it allows) and by the grid's ring
+    search are the same lists, ties included (a lattice: many equal distances), and match
+    cKDTree; a scan's lists of a chunk it no longer uses do not leak into the next one."""
+    rng = np.random.default_rng(rng_seed + 16)
+    surfels = Surfels(4 * 512 * NODE_NEIGHBOURS)
+    graph = DeformationGraph(512, node_radius=R_NODE)
+    b = GraphBuilder(surfels, graph, edge_scan=True)
+    assert b.edge_scan and b.edge_chunks == 4
+    lattice = np.stack(np.meshgrid(*[np.arange(6) * 0.03] * 3, indexing="ij"), -1).reshape(-1, 3) + [0, 0, 2.0]
+    cluster = rng.normal(size=(200, 3)) * 0.06 + [0.5, 0.0, 2.0]
+    line = np.c_[np.arange(20) * 0.15, np.zeros(20), np.full(20, 3.0)]
+    lonely = rng.uniform(-3, 3, (40, 3)) + [0.0, 0.0, 8.0]
+    rest = np.concatenate([cluster, line, lonely])
+    for pos, check in ((np.concatenate([lattice, rest]), False), (rest, True), (cluster[:7], True),
+                       (lattice[:1], False)):
+        pos = pos.astype(np.float32)
+        graph.from_numpy({"ref_pos": pos})
+        b.build_index()
+        b.edge_scan = False
+        b.update_edges()
+        ring = graph.to_numpy()["neighbours"]
+        b.edge_scan = True
+        for chunks in (4, 3, 1, 2):
+            graph.from_numpy({"ref_pos": pos, "neighbours": np.full((len(pos), NODE_NEIGHBOURS), 7, np.int32)})
+            b.update_edges(chunks=chunks)
+            g = graph.to_numpy()
+            np.testing.assert_array_equal(g["neighbours"], ring, err_msg=f"{len(pos)} nodes, {chunks} chunks")
+        if check:
+            check_edges(g, b.options.max_edge_length)
+    assert (ring == -1).all()                                # one node: no edge
+    with pytest.raises(ValueError, match="chunks must be 1..4"):
+        b.update_edges(chunks=5)
+    # a surfel scratch smaller than one chunk's lists: the ring search
+    assert not GraphBuilder(Surfels(SMALL_CAP), graph, edge_scan=True).edge_scan
