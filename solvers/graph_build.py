@@ -38,22 +38,30 @@ them when the graph is empty: the first frame; only the uncovered ones afterward
    top-level loops, as ``tifusion.surfel_fusion.BlendedNodeInit`` does). Their live
    position is their reference position, their on-body flag the source surfel's.
 
-After nodes are added the node index (a ``PointHashGrid`` over the node positions, owned by a
-``BodyKNN``) is rebuilt and every node's edges recomputed (``update_edges``): its 8 nearest other
+Node queries. On the CPU they run on the node index (a ``PointHashGrid`` over the node positions,
+owned by a ``BodyKNN``), rebuilt after every call that added nodes. On CUDA (``node_scan``) the
+sampler's coverage and spacing tests and the surfel → node KNN of a growth call's rows scan the
+nodes instead — a graph of ~1000 nodes is cheaper to scan than the index is to rebuild (22
+device tasks) — with the same results, and the index is rebuilt only when something needs it
+(``ensure_index``: a KNN of more rows than the scan takes, a saved state). After nodes are
+added every node's edges are recomputed (``update_edges``): its 8 nearest other
 nodes closer than ``max_edge_length`` (20 cm), exact, ties to the smaller index — on the CPU by a
 ring search on that grid; on CUDA by a parallel scan (``edge_scan``): one thread per (node,
 chunk of the nodes) keeps the chunk's 8 nearest, one thread per node merges the chunks' lists.
 The ring search's time is its slowest thread's: a node with fewer than 8 others near it searches
 out to ``max_edge_length`` (~5000 grid cells at 20 cm and r_node cells), 0.3–0.6 ms on an H100
-for a graph of ~900 nodes; the scan gives the same 8 nodes in the same order. Surfel →
+for a graph of ~900 nodes; the scan gives the same 8 nodes in the same order (bitwise where
+both kernels compute a distance alike: on CUDA the compiler may contract its multiply-adds
+differently in the two, which can only reorder ties closer than float32 rounding). Surfel →
 node neighbours (``update_surfel_nodes``) are the exact 4 nearest nodes of a surfel row range
-from ``BodyKNN.query_range`` on the same grid, reweighted w_k = exp(−d_k²/(2 r_node²)),
-normalised.
+(``BodyKNN.query_range`` on the index, or ``query_range_scan``), reweighted
+w_k = exp(−d_k²/(2 r_node²)), normalised.
 """
 
 import dataclasses
 import logging
 import math
+import os
 
 import taichi as ti
 from tifusion.fields import sparse
@@ -202,6 +210,25 @@ def _func_any_within(grid: ti.template(), q, radius):
 
 
 @ti.func
+def _func_any_node_within(grid: ti.template(), graph: ti.template(), scan, q, radius):
+    """``_func_any_within`` on the node index (``scan`` 0) or by a scan of the graph's nodes
+    (``scan`` 1: the same answer, the same float32 test, with no index)."""
+    found = 0
+    if scan == 0:
+        found = _func_any_within(grid, q, radius)
+    else:
+        r2 = radius * radius
+        n = graph.count[None]
+        k = 0
+        while k < n and found == 0:
+            d = graph.ref_pos[k] - q
+            if d.dot(d) < r2:
+                found = 1
+            k += 1
+    return found
+
+
+@ti.func
 def _func_shell_offset(r, t):
     """Offset of entry t of the cells at Chebyshev distance exactly r (24 r² + 2 of them, 1 for
     r = 0): the two z faces, then the two y faces without their z rims, then the x faces."""
@@ -321,8 +348,9 @@ class GraphBuilder:
         builder.grow(start, n)                       # nodes where the new surfels are uncovered
 
     The node index must describe the graph's current nodes: the builder keeps it so after its
-    own changes; after changing the graph elsewhere (``from_numpy``, a reset), call
-    ``build_index``. A sampling call on a stale index (detected by its node count) raises.
+    own changes (with ``node_scan``, lazily: ``ensure_index``); after changing the graph
+    elsewhere (``from_numpy``, a reset), call ``build_index``. A sampling call after such a
+    change without it (detected by the node count) raises.
 
     Host reads: each sampling call reads one small result vector (which also gives the node
     count the index rebuild needs) and, when nodes were added, r_node for the index cell size;
@@ -330,13 +358,29 @@ class GraphBuilder:
     """
 
     def __init__(self, surfels, graph, options: "GraphBuildOptions | None" = None,
-                 edge_scan: "bool | None" = None):
+                 edge_scan: "bool | None" = None, node_scan: "bool | None" = None):
         self.surfels = surfels
         self.graph = graph
         self.options = (options or GraphBuildOptions()).validate()
+        cuda = _ti_impl.current_cfg().arch == ti.cuda
+
+        def default(name):                    # a benchmark's switch: TIFUSION_{EDGE,NODE}_SCAN=0/1
+            env = os.environ.get(f"TIFUSION_{name}_SCAN")
+            return (env != "0") if env else cuda
+
         #: node edges by the parallel scan (True) or the grid's ring search (False); None: the
         #: scan on CUDA, the ring search elsewhere (module docstring). The same edges either way.
-        self.edge_scan = (_ti_impl.current_cfg().arch == ti.cuda) if edge_scan is None else bool(edge_scan)
+        self.edge_scan = default("EDGE") if edge_scan is None else bool(edge_scan)
+        #: the per-frame node queries — the sampler's coverage and spacing tests, the surfel →
+        #: node KNN of up to ``knn.cell_parallel_capacity`` rows — by scanning the nodes, so a
+        #: growth call does not rebuild the node index (True), or on the index (False); None:
+        #: the scan on CUDA (either None default: ``TIFUSION_NODE_SCAN`` / ``TIFUSION_EDGE_SCAN``
+        #: ``0`` or ``1`` when set). The same results either way. The index is then rebuilt only when a
+        #: query needs it (``ensure_index``: a larger KNN, the ring-search edges, a saved state).
+        self.node_scan = default("NODE") if node_scan is None else bool(node_scan)
+        #: host-side counts: the nodes the index holds, the nodes the graph has (None: unknown).
+        self._index_count = None
+        self._nodes_host = None
         # Node index for every neighbour query: a PointHashGrid of the node positions inside a
         # BodyKNN (exact 4-NN of surfels → nodes); node edges and the coverage tests scan its grid.
         self.knn = BodyKNN(graph.capacity, options=KNNOptions())
@@ -376,12 +420,32 @@ class GraphBuilder:
 
     def build_index(self, count: int | None = None) -> int:
         """Rebuild the node index over the graph's first ``count`` nodes (default: all, a host
-        read); returns the node count it holds."""
+        read); returns the node count it holds. Also what to call after changing the graph
+        outside the builder (``from_numpy``, a reset): the builder then knows its node count."""
         n = self.graph.node_count() if count is None else int(count)
         c = self.options.index_cell_factor
         cell = None if c is None else float(c) * float(self.graph.node_radius_host)
         self.knn.build(self.graph.ref_pos, n, cell)
+        self._index_count = self._nodes_host = n
         return n
+
+    def node_count_known(self) -> int:
+        """The graph's node count as the builder last learnt it (a host read when unknown)."""
+        if self._nodes_host is None:
+            self._nodes_host = self.graph.node_count()
+        return self._nodes_host
+
+    def ensure_index(self) -> int:
+        """Rebuild the node index when it does not hold the graph's nodes (``node_scan`` lets it
+        fall behind); returns the node count."""
+        n = self.node_count_known()
+        if self._index_count != n:
+            self.build_index(n)
+        return n
+
+    def index_loaded(self, count: int) -> None:
+        """The node index and the graph were restored (``from_numpy``) holding ``count`` nodes."""
+        self._index_count = self._nodes_host = int(count)
 
     def sample_nodes(self, start: int = 0, count: int | None = None, node_init=None) -> tuple:
         """Sample nodes among surfel rows ``start..start+count-1`` (default: to the live count)
@@ -392,12 +456,15 @@ class GraphBuilder:
         start, count = self._surfel_range(start, count)
         opt = self.options.validate()
         self._kernel_sample(start, count, float(opt.voxel_factor), float(opt.spacing_factor),
-                            float(opt.coverage_factor), int(opt.source_on_body), node_init or self._identity)
+                            float(opt.coverage_factor), int(opt.source_on_body), int(self.node_scan),
+                            -1 if self._nodes_host is None else int(self._nodes_host), node_init or self._identity)
         first, after, stale, refused, cells_dropped, outside, dropped_total, _ = (
             int(x) for x in self._result.to_numpy())
+        self._nodes_host = after
         #: (node count, graph.dropped) after the last sampling call (from its one read).
         self.last_counts = (after, dropped_total)
         if stale:
+            self._nodes_host = None
             raise RuntimeError("GraphBuilder.sample_nodes: the node index does not match the graph's node "
                                "count (the graph changed outside the builder): call build_index() first")
         if refused or cells_dropped or outside:
@@ -405,7 +472,10 @@ class GraphBuilder:
                         "the cell capacity, %d surfels outside the voxel domain; their surfels may stay "
                         "uncovered", refused, self.graph.capacity, cells_dropped, outside)
         if after > first:
-            self.build_index(after)
+            if not self.node_scan:
+                self.build_index(after)
+            elif not self.edge_scan:
+                self.ensure_index()           # the ring search needs the index
             self.update_edges()
         return first, after - first
 
@@ -444,14 +514,21 @@ class GraphBuilder:
         """4 nearest nodes and Gaussian weights of surfel rows ``start..start+count-1``.
 
         Two launches: the exact KNN of the reference positions (read in place from their vec4
-        records), then the weights. Clobbers the surfels' ``scratch_*`` fields.
+        records; by a scan of the nodes with ``node_scan`` where it fits, else on the index),
+        then the weights. Clobbers the surfels' ``scratch_*`` fields.
         """
         start, count = self._surfel_range(start, count)
         if count == 0:
             return
         s = self.surfels
-        self.knn.query_range(s.ref_pos_conf, start, count, s.node_ids, s.node_weights, s.scratch_dist,
-                             s.scratch_flag)
+        if self.node_scan and self.knn.scan_fits(count):
+            self.knn.query_range_scan(self.graph.ref_pos, self.node_count_known(), s.ref_pos_conf, start, count,
+                                      s.node_ids, s.node_weights, s.scratch_dist, s.scratch_flag)
+        else:
+            if self.node_scan:
+                self.ensure_index()
+            self.knn.query_range(s.ref_pos_conf, start, count, s.node_ids, s.node_weights, s.scratch_dist,
+                                 s.scratch_flag)
         self._kernel_node_weights(start, count)
 
     def stats(self) -> dict:
@@ -465,8 +542,12 @@ class GraphBuilder:
 
     @ti.kernel
     def _kernel_sample(self, start: ti.i32, count: ti.i32, voxel_factor: ti.f32, spacing_factor: ti.f32,
-                       coverage_factor: ti.f32, source_on_body: ti.i32, node_init: ti.template()):
-        """Node sampling among surfel rows start..start+count-1 (see the module docstring)."""
+                       coverage_factor: ti.f32, source_on_body: ti.i32, scan: ti.i32, known: ti.i32,
+                       node_init: ti.template()):
+        """Node sampling among surfel rows start..start+count-1 (see the module docstring);
+        ``scan`` 1: the coverage and spacing tests scan the nodes (the index may be stale), and
+        the call is refused as stale when the graph's node count is not ``known`` (the builder's
+        count; −1: unknown) — with the index, when it is not the index's."""
         s = self.surfels
         g = self.graph
         grid = self.knn.grid
@@ -494,7 +575,9 @@ class GraphBuilder:
         for k in ti.static(range(len(STAT_NAMES))):
             self._stats[k] = 0
         stale = 0
-        if grid.count[None] != g.count[None]:
+        if scan == 0 and grid.count[None] != g.count[None]:
+            stale = 1
+        if scan != 0 and known >= 0 and known != g.count[None]:
             stale = 1
         self._result[None] = ti.Vector([g.count[None], g.count[None], stale, 0, 0, 0, 0, 0])
 
@@ -506,7 +589,7 @@ class GraphBuilder:
                 p = _func_xyz(s.ref_pos_conf[i])
                 if self._result[None][2] == 0 and _func_valid_position(p) and (
                         source_on_body < 0 or s.on_body[i] == source_on_body):
-                    if _func_any_within(grid, p, self._coverage[None]) == 0:
+                    if _func_any_node_within(grid, g, scan, p, self._coverage[None]) == 0:
                         src = 1
                         wv = ti.cast(ti.floor(p / g.voxel_size[None]), ti.i32)
                         self._voxel[i] = wv
@@ -556,7 +639,7 @@ class GraphBuilder:
                     g.voxel_pos[v] = p
                     g.voxel_src[v] = i
                     state = VOXEL_UNDECIDED
-                    if _func_any_within(grid, p, self._spacing[None]) != 0:
+                    if _func_any_node_within(grid, g, scan, p, self._spacing[None]) != 0:
                         state = VOXEL_REJECTED
                         ti.atomic_add(self._stats[_ST_REJECTED_EXISTING], 1)
                     g.voxel_state[v] = state

@@ -735,3 +735,61 @@ def test_edge_scan_matches_the_ring_search(rng_seed):
         b.update_edges(chunks=5)
     # a surfel scratch smaller than one chunk's lists: the ring search
     assert not GraphBuilder(Surfels(SMALL_CAP), graph, edge_scan=True).edge_scan
+
+
+def _graph_by_position(g, s):
+    """A graph and its surfels' node links in row-order-free terms: nodes sorted by position,
+    each node's edges and each surfel's 4 nodes as positions (NaN for none)."""
+    pos = g["ref_pos"].astype(np.float64)
+    order = np.lexsort(pos.T[::-1])
+    at = lambda ids: np.where((ids >= 0)[..., None], pos[np.maximum(ids, 0)], np.nan)   # noqa: E731
+    return pos[order], at(g["neighbours"])[order], at(s["node_ids"]), s["node_weights"]
+
+
+def test_node_scan_matches_the_index(rig, rng_seed):
+    """The builder's ``node_scan`` (coverage and spacing tests and the surfel → node KNN by a
+    scan of the nodes, no index rebuild per growth call) gives the same graph, edges, surfel
+    nodes and weights as the index, over a first sampling and two growth calls; it leaves the
+    index behind until ``ensure_index``, and still refuses a graph changed behind its back."""
+    rng = np.random.default_rng(rng_seed + 17)
+    s, b, graph = rig["surfels"], rig["builder"], rig["graph"]
+    ball, _ = sphere(rng, 6000)
+    d_ball = None
+    patch, _ = plane(rng, 3000, (-0.25, -0.05, 1.25), (1, 0, 0), (0, 0, 1))
+    results = []
+    orig = (b.node_scan, b.edge_scan)
+    for scan in (False, True):
+        b.node_scan = b.edge_scan = scan              # (the ring-search edges would need the index)
+        try:
+            s.from_numpy(surfel_rows(ball))
+            n0 = b.initialise()
+            if d_ball is None:
+                d_ball = cKDTree(graph.to_numpy()["ref_pos"].astype(np.float64)).query(ball.astype(np.float64))[0]
+            covered = ball[d_ball < 0.9 * R_NODE][:1500]
+            grown = []
+            for rows in (covered, patch):
+                start, cnt = s.append_numpy(surfel_rows(rows))
+                grown.append(b.grow(start, cnt)[1])
+            assert grown[0] == 0 and grown[1] > 0
+            if scan:
+                n = graph.node_count()
+                assert int(b.knn.grid.count[None]) == n0 < n        # the index fell behind
+                assert b.ensure_index() == n and int(b.knn.grid.count[None]) == n
+            results.append(_graph_by_position(graph.to_numpy(), s.to_numpy()))
+        finally:
+            b.node_scan, b.edge_scan = orig
+    for want, got in zip(*results):
+        np.testing.assert_array_equal(got, want)
+    check_edges(graph.to_numpy(), b.options.max_edge_length)
+    # a graph changed outside the builder is refused in scan mode too
+    b.node_scan = True
+    try:
+        graph.from_numpy({"ref_pos": ball[:5]})
+        b.build_index()
+        graph.from_numpy({"ref_pos": ball[:7]})
+        with pytest.raises(RuntimeError, match="build_index"):
+            b.sample_nodes()
+        b.build_index()
+        assert b.sample_nodes()[1] > 0
+    finally:
+        b.node_scan = orig[0]

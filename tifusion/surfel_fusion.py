@@ -108,10 +108,11 @@ class BlendedNodeInit:
     dual-quaternion blend of the 4 nearest existing nodes (Gaussian weights, r_node), as
     SurfelWarp does, so surfels that gain the new node keep the warp they had.
 
-    ``grid``: the ``GraphBuilder``'s node index, which holds exactly the nodes that existed
-    before the growth call while it samples (the sampler appends nothing when it is stale), so
-    its count is the number of nodes that may be blended. The 4 nearest come from a scan of
-    those nodes (ties to the smaller node index).
+    The nodes that may be blended are those that existed before the growth call: rows below
+    the call's first new node inside the sampler (``func_blend_range``); for ``node_dq``, the
+    nodes of ``grid``, the ``GraphBuilder``'s node index (current while the sampler runs on it;
+    with the builder's ``node_scan`` it may hold fewer, so the sampler uses the parallel path).
+    The 4 nearest come from a scan of those nodes (ties to the smaller node index).
 
     Inside the sampler (``func_blend_range``, called by ``GraphBuilder`` after it has appended a
     call's nodes) the scan is parallel: one thread per (new node, chunk of ``BLEND_SCAN_CHUNK``
@@ -151,11 +152,10 @@ class BlendedNodeInit:
         return best_i, best_d
 
     @ti.func
-    def _func_nearest4(self, position):
+    def _func_nearest4(self, position, n):
         """Indices (ivec4, nearest first, −1 padding) and squared distances (vec4, m²) of the 4
-        nearest of the first ``grid.count`` nodes."""
+        nearest of the first ``n`` nodes."""
         g = self.graph
-        n = self.grid.count[None]
         best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
         best_i = ti.Vector([-1, -1, -1, -1])
         for k in range(n):
@@ -186,13 +186,13 @@ class BlendedNodeInit:
     def node_dq(self, position):
         """The blended transform (real wxyz, dual wxyz) for a node at ``position`` (metres), by a
         scan in the calling thread."""
-        best_i, best_d = self._func_nearest4(position)
+        best_i, best_d = self._func_nearest4(position, self.grid.count[None])
         return self._func_blend(best_i, best_d)
 
     @ti.func
     def func_blend_range(self, first):
         """``g.dq`` of the nodes ``first..g.count-1`` (appended by this growth call), blended from
-        the ``grid.count`` old nodes by the parallel scan (class docstring). Two top-level loops:
+        the ``first`` old nodes by the parallel scan (class docstring). Two top-level loops:
         called at a kernel's top level, its tasks."""
         g = self.graph
         C = ti.static(BLEND_SCAN_CHUNK)
@@ -201,7 +201,7 @@ class BlendedNodeInit:
         for t in range(MN * NCH):
             j = t // NCH
             c = t % NCH
-            n_old = self.grid.count[None]
+            n_old = first
             if first + j < g.count[None] and c * C < n_old:
                 p = g.ref_pos[first + j]
                 best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
@@ -218,7 +218,7 @@ class BlendedNodeInit:
                 best_d = ti.Vector([1e30, 1e30, 1e30, 1e30])
                 best_i = ti.Vector([-1, -1, -1, -1])
                 if j < MN:
-                    n_old = self.grid.count[None]
+                    n_old = first
                     for c in range(NCH):
                         if c * C < n_old:
                             for s in ti.static(range(4)):
@@ -226,7 +226,7 @@ class BlendedNodeInit:
                                 if k >= 0:
                                     best_i, best_d = self._func_insert4(best_i, best_d, k, self._cand_d[j, c, s])
                 else:
-                    best_i, best_d = self._func_nearest4(g.ref_pos[first + j])
+                    best_i, best_d = self._func_nearest4(g.ref_pos[first + j], first)
                 g.dq[first + j] = self._func_blend(best_i, best_d)
 
 
@@ -616,6 +616,7 @@ class SurfelFusion:
                 s[name] = int(getattr(self.surfels, name)[None])
             d["surfels"] = s
             d["graph"] = self.graph.to_numpy()
+            self.builder.ensure_index()          # node_scan may have left it behind
             d["node_index"] = self.builder.knn.grid.to_numpy()
         return d
 
@@ -658,6 +659,7 @@ class SurfelFusion:
                 getattr(self.surfels, name)[None] = value
             self.graph.from_numpy(dict(d["graph"]))
             self.builder.knn.grid.from_numpy(d["node_index"])
+            self.builder.index_loaded(int(d["graph"]["count"]))
         elif self._built:
             self.surfels.clear()
             self.graph.clear()
