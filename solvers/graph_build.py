@@ -210,11 +210,11 @@ def _func_any_within(grid: ti.template(), q, radius):
 
 
 @ti.func
-def _func_any_node_within(grid: ti.template(), graph: ti.template(), scan, q, radius):
+def _func_any_node_within(grid: ti.template(), graph: ti.template(), scan: ti.template(), q, radius):
     """``_func_any_within`` on the node index (``scan`` 0) or by a scan of the graph's nodes
-    (``scan`` 1: the same answer, the same float32 test, with no index)."""
+    (``scan`` 1: the same answer, the same float32 test, with no index). ``scan`` is static."""
     found = 0
-    if scan == 0:
+    if ti.static(scan == 0):
         found = _func_any_within(grid, q, radius)
     else:
         r2 = radius * radius
@@ -542,10 +542,11 @@ class GraphBuilder:
 
     @ti.kernel
     def _kernel_sample(self, start: ti.i32, count: ti.i32, voxel_factor: ti.f32, spacing_factor: ti.f32,
-                       coverage_factor: ti.f32, source_on_body: ti.i32, scan: ti.i32, known: ti.i32,
+                       coverage_factor: ti.f32, source_on_body: ti.i32, scan: ti.template(), known: ti.i32,
                        node_init: ti.template()):
         """Node sampling among surfel rows start..start+count-1 (see the module docstring);
-        ``scan`` 1: the coverage and spacing tests scan the nodes (the index may be stale), and
+        ``scan`` 1 (a template value: each compiles only its own tests): the coverage and spacing
+        tests scan the nodes (the index may be stale), and
         the call is refused as stale when the graph's node count is not ``known`` (the builder's
         count; −1: unknown) — with the index, when it is not the index's."""
         s = self.surfels
@@ -575,10 +576,12 @@ class GraphBuilder:
         for k in ti.static(range(len(STAT_NAMES))):
             self._stats[k] = 0
         stale = 0
-        if scan == 0 and grid.count[None] != g.count[None]:
-            stale = 1
-        if scan != 0 and known >= 0 and known != g.count[None]:
-            stale = 1
+        if ti.static(scan == 0):
+            if grid.count[None] != g.count[None]:
+                stale = 1
+        else:
+            if known >= 0 and known != g.count[None]:
+                stale = 1
         self._result[None] = ti.Vector([g.count[None], g.count[None], stale, 0, 0, 0, 0, 0])
 
         # 3. Sources: valid, of the requested kind, farther than the coverage radius from every
