@@ -90,7 +90,8 @@ def main(argv=None):
     else:
         import tempfile
 
-        path = tempfile.mktemp(suffix=".json")
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+            path = f.name
         prof.export_chrome_trace(path)
     with open(path) as f:
         events = json.load(f)["traceEvents"]

@@ -71,7 +71,7 @@ from tifusion.fields.graph import (DQ_IDENTITY, NODE_NEIGHBOURS, VOXEL_ACCEPTED,
 
 from taichi.lang import impl as _ti_impl
 
-from .knn import BodyKNN, KNNOptions
+from .knn import BodyKNN, KNNOptions, ti_insert_k
 
 log = logging.getLogger("tifusion.graph_build")
 
@@ -314,16 +314,8 @@ def ti_grid_nearest_k(grid: ti.template(), q, self_index, max_d2, K: ti.template
                             j = grid.sorted_index[u]
                             d = grid.sorted_position[u] - q
                             d2 = d.dot(d)
-                            if j != self_index and d2 < max_d2 and (
-                                    d2 < best_d2[K - 1] or (d2 == best_d2[K - 1] and j < best_i[K - 1])):
-                                best_d2[K - 1] = d2
-                                best_i[K - 1] = j
-                                for w in ti.static(range(K - 1, 0, -1)):
-                                    if best_d2[w] < best_d2[w - 1] or (best_d2[w] == best_d2[w - 1]
-                                                                       and best_i[w] < best_i[w - 1]):
-                                        td, tj = best_d2[w], best_i[w]
-                                        best_d2[w], best_i[w] = best_d2[w - 1], best_i[w - 1]
-                                        best_d2[w - 1], best_i[w - 1] = td, tj
+                            if j != self_index and d2 < max_d2:
+                                ti_insert_k(best_d2, best_i, d2, j, K)
             bound = _func_outside_bound(grid, q, cc, r)
             safe = bound * (1.0 - _BOUND_REL_SHRINK) - slack
             if bound >= _NO_BOUND or (safe > 0.0 and best_d2[K - 1] < safe * safe):
@@ -733,21 +725,6 @@ class GraphBuilder:
             if k < g.count[None]:
                 g.neighbours[k] = _func_nearest_others(self.knn.grid, g.ref_pos[k], k, max_d2)
 
-    @ti.func
-    def _func_insert_edge(self, best_i, best_d2, j, d2):
-        """The sorted NODE_NEIGHBOURS-list (nearest first, ties by smaller index) with node j at
-        squared distance d2 in it when it beats the last entry (``ti_grid_nearest_k``'s rule)."""
-        K = ti.static(NODE_NEIGHBOURS)
-        if d2 < best_d2[K - 1] or (d2 == best_d2[K - 1] and j < best_i[K - 1]):
-            best_d2[K - 1] = d2
-            best_i[K - 1] = j
-            for w in ti.static(range(K - 1, 0, -1)):
-                if best_d2[w] < best_d2[w - 1] or (best_d2[w] == best_d2[w - 1] and best_i[w] < best_i[w - 1]):
-                    td, tj = best_d2[w], best_i[w]
-                    best_d2[w], best_i[w] = best_d2[w - 1], best_i[w - 1]
-                    best_d2[w - 1], best_i[w - 1] = td, tj
-        return best_i, best_d2
-
     @ti.kernel
     def _kernel_node_edges_scan(self, max_d2: ti.f32, n_chunks: ti.i32):
         """``_kernel_node_edges`` by the parallel scan: thread (chunk c, node k) keeps the 8
@@ -773,7 +750,7 @@ class GraphBuilder:
                     d = g.ref_pos[j] - q
                     d2 = d.dot(d)
                     if j != k and d2 < max_d2:
-                        best_i, best_d2 = self._func_insert_edge(best_i, best_d2, j, d2)
+                        ti_insert_k(best_d2, best_i, d2, j, K)
                 for w in ti.static(range(K)):
                     self._source[(k * NCH + c) * K + w] = best_i[w]
         for k in range(CAPN):
@@ -790,7 +767,7 @@ class GraphBuilder:
                             j = self._source[(k * NCH + c) * K + w]
                             if j >= 0:
                                 d = g.ref_pos[j] - q
-                                best_i, best_d2 = self._func_insert_edge(best_i, best_d2, j, d.dot(d))
+                                ti_insert_k(best_d2, best_i, d.dot(d), j, K)
                 g.neighbours[k] = best_i
 
     @ti.kernel

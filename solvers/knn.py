@@ -175,16 +175,23 @@ def _func_before(d2_a, i_a, d2_b, i_b):
 
 
 @ti.func
-def _func_insert(best_d2: ti.template(), best_i: ti.template(), d2, idx):
-    """Insert a candidate into the sorted 4-slot list (in place); the 4th slot falls off."""
-    if _func_before(d2, idx, best_d2[K_NEIGHBOURS - 1], best_i[K_NEIGHBOURS - 1]):
-        best_d2[K_NEIGHBOURS - 1] = d2
-        best_i[K_NEIGHBOURS - 1] = idx
-        for j in ti.static(range(K_NEIGHBOURS - 1, 0, -1)):
+def ti_insert_k(best_d2: ti.template(), best_i: ti.template(), d2, idx, K: ti.template()):
+    """Insert a candidate into a sorted K-slot list (in place: nearest first, ties by smaller
+    index); the last slot falls off."""
+    if _func_before(d2, idx, best_d2[K - 1], best_i[K - 1]):
+        best_d2[K - 1] = d2
+        best_i[K - 1] = idx
+        for j in ti.static(range(K - 1, 0, -1)):
             if _func_before(best_d2[j], best_i[j], best_d2[j - 1], best_i[j - 1]):
                 td, ti_ = best_d2[j], best_i[j]
                 best_d2[j], best_i[j] = best_d2[j - 1], best_i[j - 1]
                 best_d2[j - 1], best_i[j - 1] = td, ti_
+
+
+@ti.func
+def _func_insert(best_d2: ti.template(), best_i: ti.template(), d2, idx):
+    """Insert a candidate into the sorted 4-slot list (in place); the 4th slot falls off."""
+    ti_insert_k(best_d2, best_i, d2, idx, K_NEIGHBOURS)
 
 
 # Points loaded per step of a range scan: the loads of a step are independent, so one thread
