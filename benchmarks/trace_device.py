@@ -95,8 +95,11 @@ def main(argv=None):
         prof.export_chrome_trace(path)
     with open(path) as f:
         events = json.load(f)["traceEvents"]
+    # the host's frame marks only: the profiler also writes each mark's device-side copy
+    # ("gpu_user_annotation"), which would count every frame twice
     marks = sorted((e["ts"], e["ts"] + e["dur"], e["name"]) for e in events
-                   if e.get("ph") == "X" and str(e.get("name", "")).startswith("tifusion_frame_"))
+                   if e.get("ph") == "X" and str(e.get("name", "")).startswith("tifusion_frame_")
+                   and e.get("cat") != "gpu_user_annotation")
     dev = [(e["ts"], e["ts"] + e["dur"], e["name"], e.get("cat", "")) for e in events
            if e.get("ph") == "X" and e.get("cat") in ("kernel", "gpu_memcpy", "gpu_memset")]
     if not dev:
