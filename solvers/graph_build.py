@@ -346,7 +346,11 @@ class GraphBuilder:
 
     Host reads: each sampling call reads one small result vector (which also gives the node
     count the index rebuild needs) and, when nodes were added, r_node for the index cell size;
-    ``update_edges`` and the kernels of ``update_surfel_nodes`` read nothing.
+    ``update_edges`` and the kernels of ``update_surfel_nodes`` read nothing. With the node and
+    edge scans a growth call can leave its read for later (``grow(..., defer=True)``, then
+    ``finish_pending``): the edges then follow on the device, gated by the result there, and the
+    new rows' node KNN scans up to a host bound (the known count plus the rows), stopping at the
+    device's count — the same results as the reading call's.
     """
 
     def __init__(self, surfels, graph, options: "GraphBuildOptions | None" = None,
@@ -373,6 +377,13 @@ class GraphBuilder:
         #: host-side counts: the nodes the index holds, the nodes the graph has (None: unknown).
         self._index_count = None
         self._nodes_host = None
+        #: a deferred sampling call (``sample_nodes(defer=True)``) whose result is not read yet,
+        #: and the host's upper bound on the node count meanwhile.
+        self._pending = False
+        self._nodes_bound = None
+        #: ``last_counts`` of the last deferred call once read, kept when later calls replace
+        #: ``last_counts``.
+        self.deferred_counts = None
         # Node index for every neighbour query: a PointHashGrid of the node positions inside a
         # BodyKNN (exact 4-NN of surfels → nodes); node edges and the coverage tests scan its grid.
         self.knn = BodyKNN(graph.capacity, options=KNNOptions())
@@ -414,6 +425,7 @@ class GraphBuilder:
         """Rebuild the node index over the graph's first ``count`` nodes (default: all, a host
         read); returns the node count it holds. Also what to call after changing the graph
         outside the builder (``from_numpy``, a reset): the builder then knows its node count."""
+        self.finish_pending()
         n = self.graph.node_count() if count is None else int(count)
         c = self.options.index_cell_factor
         cell = None if c is None else float(c) * float(self.graph.node_radius_host)
@@ -423,6 +435,7 @@ class GraphBuilder:
 
     def node_count_known(self) -> int:
         """The graph's node count as the builder last learnt it (a host read when unknown)."""
+        self.finish_pending()
         if self._nodes_host is None:
             self._nodes_host = self.graph.node_count()
         return self._nodes_host
@@ -437,19 +450,70 @@ class GraphBuilder:
 
     def index_loaded(self, count: int) -> None:
         """The node index and the graph were restored (``from_numpy``) holding ``count`` nodes."""
+        self._pending = False
         self._index_count = self._nodes_host = int(count)
 
-    def sample_nodes(self, start: int = 0, count: int | None = None, node_init=None) -> tuple:
+    def discard_pending(self) -> None:
+        """Forget a deferred sampling call's result unread (the graph is being replaced)."""
+        self._pending = False
+        self._nodes_bound = None
+
+    def can_defer(self, count: int) -> bool:
+        """True when a growth call over ``count`` surfel rows can leave its result unread
+        (``sample_nodes(defer=True)``): the node scan and the edge scan are on and the rows'
+        node KNN fits one scan."""
+        return self.node_scan and self.edge_scan and self.knn.scan_fits(count)
+
+    @property
+    def pending(self) -> bool:
+        """A deferred sampling call's result is still unread (``finish_pending``)."""
+        return self._pending
+
+    def finish_pending(self):
+        """Read a deferred sampling call's result (one host read) and act on it as
+        ``sample_nodes`` does: ``last_counts``, the warnings, the error for a graph changed
+        behind the builder. Returns ``(first, n_new)``, or None when nothing was pending."""
+        if not self._pending:
+            return None
+        self._pending = False
+        self._nodes_bound = None
+        out = self._take_result(edges_done=True)
+        self.deferred_counts = self.last_counts
+        return out
+
+    def sample_nodes(self, start: int = 0, count: int | None = None, node_init=None, defer: bool = False):
         """Sample nodes among surfel rows ``start..start+count-1`` (default: to the live count)
         that no node covers yet; append them, rebuild the index, recompute every node's edges.
 
-        Returns ``(first, n_new)``: the new nodes are rows ``first..first+n_new-1``.
+        Returns ``(first, n_new)``: the new nodes are rows ``first..first+n_new-1``. With
+        ``defer`` (``can_defer``: the node and edge scans on), nothing is read: the edges are
+        recomputed on the device when nodes were added, the call returns None, and its result is
+        read by ``finish_pending`` — called by every later method that needs it, so a frame's
+        host can queue the next work while the device samples.
         """
         start, count = self._surfel_range(start, count)
+        self.finish_pending()
+        if defer and not self.can_defer(count):
+            raise ValueError("GraphBuilder.sample_nodes: defer needs node_scan, edge_scan and at most "
+                             f"{self.knn.cell_parallel_capacity} rows ({count} given)")
         opt = self.options.validate()
+        known = -1 if self._nodes_host is None else int(self._nodes_host)
         self._kernel_sample(start, count, float(opt.voxel_factor), float(opt.spacing_factor),
                             float(opt.coverage_factor), int(opt.source_on_body), int(self.node_scan),
-                            -1 if self._nodes_host is None else int(self._nodes_host), node_init or self._identity)
+                            known, node_init or self._identity)
+        if defer:
+            # the edges follow on the device when nodes were added; the result waits for
+            # finish_pending (the next call that needs it, or the caller's)
+            self._kernel_node_edges_scan(float(self.options.max_edge_length) ** 2, self.edge_chunks, 1)
+            self._pending = True
+            cap = int(self.graph.capacity)
+            self._nodes_bound = cap if known < 0 else min(cap, known + count)
+            self._nodes_host = None
+            return None
+        return self._take_result(edges_done=False)
+
+    def _take_result(self, edges_done: bool):
+        """The sampling call's one host read and what follows from it (``sample_nodes``)."""
         first, after, stale, refused, cells_dropped, outside, dropped_total, _ = (
             int(x) for x in self._result.to_numpy())
         self._nodes_host = after
@@ -463,7 +527,7 @@ class GraphBuilder:
             log.warning("GraphBuilder: %d nodes refused by the graph capacity (%d), %d sampling cells past "
                         "the cell capacity, %d surfels outside the voxel domain; their surfels may stay "
                         "uncovered", refused, self.graph.capacity, cells_dropped, outside)
-        if after > first:
+        if after > first and not edges_done:
             if not self.node_scan:
                 self.build_index(after)
             elif not self.edge_scan:
@@ -474,19 +538,22 @@ class GraphBuilder:
     def initialise(self, start: int = 0, count: int | None = None, node_init=None) -> int:
         """First frame: clear the graph, sample it from surfel rows ``start..start+count-1``,
         connect it and compute those surfels' node neighbours. Returns the node count."""
+        self.finish_pending()
         self.graph.clear()
         self.build_index(0)
         _, n = self.sample_nodes(start, count, node_init)
         self.update_surfel_nodes(start, count)
         return n
 
-    def grow(self, start: int, count: int, node_init=None, update_surfels: bool = True) -> tuple:
+    def grow(self, start: int, count: int, node_init=None, update_surfels: bool = True, defer: bool = False):
         """Growth after fusion appended rows ``start..start+count-1``: nodes where they are
-        uncovered, new edges, and (``update_surfels``) those rows' node neighbours."""
-        first, n = self.sample_nodes(start, count, node_init)
+        uncovered, new edges, and (``update_surfels``) those rows' node neighbours. Returns
+        ``(first, n_new)``; with ``defer`` (``can_defer(count)``) None, read nothing: the result
+        comes from ``finish_pending``."""
+        out = self.sample_nodes(start, count, node_init, defer=defer)
         if update_surfels:
             self.update_surfel_nodes(start, count)
-        return first, n
+        return out
 
     def update_edges(self, chunks: int | None = None) -> None:
         """Every node's 8 nearest other nodes closer than ``max_edge_length`` (one launch;
@@ -498,7 +565,7 @@ class GraphBuilder:
             n_ch = self.edge_chunks if chunks is None else int(chunks)
             if not 1 <= n_ch <= self.edge_chunks:
                 raise ValueError(f"GraphBuilder.update_edges: chunks must be 1..{self.edge_chunks}, not {chunks}")
-            self._kernel_node_edges_scan(max_d2, n_ch)
+            self._kernel_node_edges_scan(max_d2, n_ch, 0)
         else:
             self._kernel_node_edges(max_d2)
 
@@ -513,7 +580,12 @@ class GraphBuilder:
         if count == 0:
             return
         s = self.surfels
-        if self.node_scan and self.knn.scan_fits(count):
+        if self._pending and self.knn.scan_fits(count):
+            # the node count is on the device only: scan up to the host's bound, stop at the count
+            self.knn.query_range_scan(self.graph.ref_pos, self._nodes_bound, s.ref_pos_conf, start, count,
+                                      s.node_ids, s.node_weights, s.scratch_dist, s.scratch_flag,
+                                      count_field=self.graph.count)
+        elif self.node_scan and self.knn.scan_fits(count):
             self.knn.query_range_scan(self.graph.ref_pos, self.node_count_known(), s.ref_pos_conf, start, count,
                                       s.node_ids, s.node_weights, s.scratch_dist, s.scratch_flag)
         else:
@@ -726,12 +798,13 @@ class GraphBuilder:
                 g.neighbours[k] = _func_nearest_others(self.knn.grid, g.ref_pos[k], k, max_d2)
 
     @ti.kernel
-    def _kernel_node_edges_scan(self, max_d2: ti.f32, n_chunks: ti.i32):
+    def _kernel_node_edges_scan(self, max_d2: ti.f32, n_chunks: ti.i32, gated: ti.i32):
         """``_kernel_node_edges`` by the parallel scan: thread (chunk c, node k) keeps the 8
         nearest of nodes [c·L, (c+1)·L) other than k closer than sqrt(max_d2) (L = ⌈n / chunks⌉;
         consecutive threads are consecutive nodes of one chunk, so a warp reads the same node);
         then thread k merges its chunks' lists in chunk order, the distances
-        recomputed (the same float expression, so the same values). Lists in ``_source``."""
+        recomputed (the same float expression, so the same values). Lists in ``_source``.
+        ``gated`` 1: only when the last sampling call added nodes (its result, on the device)."""
         g = self.graph
         K = ti.static(NODE_NEIGHBOURS)
         MCH = ti.static(self.edge_chunks)
@@ -740,6 +813,8 @@ class GraphBuilder:
             c = t // CAPN
             k = t % CAPN
             n = g.count[None]
+            if gated != 0 and self._result[None][1] <= self._result[None][0]:
+                n = 0
             NCH = n_chunks
             L = (n + NCH - 1) // NCH
             if c < NCH and k < n and c * L < n:
@@ -755,6 +830,8 @@ class GraphBuilder:
                     self._source[(k * NCH + c) * K + w] = best_i[w]
         for k in range(CAPN):
             n = g.count[None]
+            if gated != 0 and self._result[None][1] <= self._result[None][0]:
+                n = 0
             if k < n:
                 NCH = n_chunks
                 L = (n + NCH - 1) // NCH

@@ -350,6 +350,8 @@ class BodyKNN:
         #: cell-parallel scratch: at most 27 chunks a query).
         self.scan_chunk = max(-(-int(point_capacity) // self._cells_near), 1)
         self.point_capacity = int(point_capacity)
+        #: () i32: the stand-in count field of a ``query_range_scan`` given its count by the host.
+        self._no_count = ti.field(ti.i32, shape=())
 
     def build(self, points: ti.Field, n: int, cell_size: float | None = None) -> None:
         """Bin the first ``n`` points of ``points`` (vec3 f32 field, metres); see PointHashGrid.build."""
@@ -360,13 +362,16 @@ class BodyKNN:
         return 0 <= int(count) <= self.cell_parallel_capacity
 
     def query_range_scan(self, points: ti.Field, n: int, queries: ti.Field, start: int, count: int,
-                         indices: ti.Field, weights: ti.Field, distances: ti.Field, on_body: ti.Field) -> None:
+                         indices: ti.Field, weights: ti.Field, distances: ti.Field, on_body: ti.Field,
+                         count_field: ti.Field | None = None) -> None:
         """``query_range`` by an exhaustive scan of the first ``n`` of ``points`` (no grid: no
         ``build``), the same results (the same float32 distances, ties by smaller index, the
         same ``max_distance`` rule and weights). One launch: (query, chunk of ``scan_chunk``
         points) threads keep their 4 best, then one thread per query merges its chunks' — on
         a GPU cheaper than building the grid for the few hundred surfels a frame appends. At
-        most ``cell_parallel_capacity`` queries (``scan_fits``) and ``point_capacity`` points."""
+        most ``cell_parallel_capacity`` queries (``scan_fits``) and ``point_capacity`` points.
+        ``count_field``: a 0-d i32 field holding the point count on the device (a count the
+        host has not read); ``n`` is then an upper bound and the scan stops at the smaller."""
         if int(count) > self.cell_parallel_capacity:
             raise ValueError(f"BodyKNN.query_range_scan: {int(count)} queries, at most {self.cell_parallel_capacity}")
         start, count = _check_rows("query_range_scan", queries, start, count, (indices, weights, distances, on_body))
@@ -377,8 +382,9 @@ class BodyKNN:
             return
         opt = self.options.validate()
         max_d2 = math.inf if opt.max_distance is None else float(opt.max_distance) ** 2
-        self._kernel_scan_range(points, n, queries, start, count, max_d2, float(opt.on_body_threshold),
-                                indices, weights, distances, on_body)
+        counted = count_field is not None
+        self._kernel_scan_range(points, n, count_field if counted else self._no_count, counted, queries, start,
+                                count, max_d2, float(opt.on_body_threshold), indices, weights, distances, on_body)
 
     def query(self, queries: ti.Field, m: int, indices: ti.Field, weights: ti.Field,
               distances: ti.Field, on_body: ti.Field) -> None:
@@ -505,12 +511,13 @@ class BodyKNN:
         on_body[i] = 1 if (best_i[0] >= 0 and d[0] < on_body_threshold) else 0
 
     @ti.kernel
-    def _kernel_scan_range(self, points: ti.template(), n: ti.i32, queries: ti.template(), start: ti.i32,
+    def _kernel_scan_range(self, points: ti.template(), n_bound: ti.i32, count_field: ti.template(),
+                           counted: ti.template(), queries: ti.template(), start: ti.i32,
                            count: ti.i32, max_d2: ti.f32, on_body_threshold: ti.f32, indices: ti.template(),
                            weights: ti.template(), distances: ti.template(), on_body: ti.template()):
         CH = ti.static(self.scan_chunk)
         NC = ti.static(self._cells_near)
-        n_chunks = (n + CH - 1) // CH
+        n_chunks = (n_bound + CH - 1) // CH
         # chunk-major: the threads of a warp take adjacent queries and read the same points
         for t in range(count * n_chunks):
             c = t // count
@@ -518,6 +525,9 @@ class BodyKNN:
             q = _func_query(queries, start + qi)
             best_d2 = ti.Vector([max_d2] * K_NEIGHBOURS, dt=ti.f32)
             best_i = ti.Vector([-1] * K_NEIGHBOURS, dt=ti.i32)
+            n = n_bound
+            if ti.static(counted):
+                n = ti.min(n_bound, count_field[None])
             for j in range(c * CH, ti.min(c * CH + CH, n)):
                 diff = points[j] - q
                 d2 = diff.dot(diff)

@@ -756,10 +756,10 @@ def test_node_scan_matches_the_index(rig, rng_seed):
     ball, _ = sphere(rng, 6000)
     d_ball = None
     patch, _ = plane(rng, 3000, (-0.25, -0.05, 1.25), (1, 0, 0), (0, 0, 1))
-    results = []
+    results, returned = [], []
     orig = (b.node_scan, b.edge_scan)
-    for scan in (False, True):
-        b.node_scan = b.edge_scan = scan              # (the ring-search edges would need the index)
+    for scan in (False, True, "deferred"):
+        b.node_scan = b.edge_scan = bool(scan)        # (the ring-search edges would need the index)
         try:
             s.from_numpy(surfel_rows(ball))
             n0 = b.initialise()
@@ -769,7 +769,23 @@ def test_node_scan_matches_the_index(rig, rng_seed):
             grown = []
             for rows in (covered, patch):
                 start, cnt = s.append_numpy(surfel_rows(rows))
-                grown.append(b.grow(start, cnt)[1])
+                if scan == "deferred":
+                    # the growth call reads nothing: its edges and the rows' node KNN follow on
+                    # the device; the result comes when asked for
+                    taken = []
+                    b._take_result = lambda edges_done, f=type(b)._take_result: taken.append(1) or f(b, edges_done)
+                    try:
+                        assert b.can_defer(cnt) and b.grow(start, cnt, defer=True) is None
+                        assert b.pending and taken == []
+                        out = b.finish_pending()
+                        assert taken == [1] and not b.pending and b.finish_pending() is None
+                        assert b.deferred_counts == b.last_counts == (graph.node_count(), 0)
+                    finally:
+                        del b._take_result
+                else:
+                    out = b.grow(start, cnt)
+                returned.append(out)
+                grown.append(out[1])
             assert grown[0] == 0 and grown[1] > 0
             if scan:
                 n = graph.node_count()
@@ -778,8 +794,10 @@ def test_node_scan_matches_the_index(rig, rng_seed):
             results.append(_graph_by_position(graph.to_numpy(), s.to_numpy()))
         finally:
             b.node_scan, b.edge_scan = orig
-    for want, got in zip(*results):
-        np.testing.assert_array_equal(got, want)
+    for other in results[1:]:
+        for want, got in zip(results[0], other):
+            np.testing.assert_array_equal(got, want)
+    assert returned[2:4] == returned[4:6] == returned[0:2]
     check_edges(graph.to_numpy(), b.options.max_edge_length)
     # a graph changed outside the builder is refused in scan mode too
     b.node_scan = True
@@ -791,5 +809,14 @@ def test_node_scan_matches_the_index(rig, rng_seed):
             b.sample_nodes()
         b.build_index()
         assert b.sample_nodes()[1] > 0
+        # ... and by a deferred call, when its result is read (nothing appended)
+        b.edge_scan = True
+        graph.from_numpy({"ref_pos": ball[:5]})
+        b.build_index()
+        graph.from_numpy({"ref_pos": ball[:7]})
+        assert b.sample_nodes(0, 1000, defer=True) is None
+        with pytest.raises(RuntimeError, match="build_index"):
+            b.finish_pending()
+        assert not b.pending and graph.node_count() == 7
     finally:
-        b.node_scan = orig[0]
+        b.node_scan, b.edge_scan = orig

@@ -452,11 +452,20 @@ class Reconstructor:
             else:
                 c.set_start(self._fitter.predict(self._x(self.body_params), self._x_before),
                             keypoints=getattr(frame, "keypoints", None))
-        info = self.engine.process(frame)
-        if self._coupling is not None:
-            self._coupling.restore_fitter()
-        if not self.use_body:
-            return info
+        # With the body, the engine leaves its graph growth's result unread (finish=False): the
+        # host queues the body's work while the device samples nodes, and reads it afterwards.
+        info = self.engine.process(frame, finish=not self.use_body)
+        try:
+            if self._coupling is not None:
+                self._coupling.restore_fitter()
+            if not self.use_body:
+                return info
+            return self._process_body(frame, info)
+        finally:
+            self.engine.finish_frame()
+
+    def _process_body(self, frame, info) -> dict:
+        """``process``'s body part, after the engine's frame."""
         t0 = self._t_lap = time.perf_counter()
         if "skipped" in info:
             self._x_before = None
@@ -469,6 +478,9 @@ class Reconstructor:
             status = STATUS_REINITIALISED
         else:
             status = self._track_body(frame, info)
+            # the body has been read: the growth's result is ready on the device, so its read
+            # costs no wait
+            self.engine.finish_frame()
             # the body fields are posed at the result: bind what fusion appended, or everything
             # after the surfel model was rebuilt
             if "reinit_reason" in info:

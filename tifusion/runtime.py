@@ -120,13 +120,21 @@ def init(arch: str = "auto", debug: bool = False, cuda_stack_bytes: int | None =
     blocks are at most ``CUDA_MAX_BLOCK_DIM`` threads (``max_block_dim``) unless given, which
     also shrinks the random states Taichi keeps per launchable thread (173 → 22 MB on an H100);
     ``TIFUSION_SATURATING_GRID=0`` keeps Taichi's defaults for both.
+
+    Taichi logs errors only (its compile warnings about the package's kernels are known and
+    harmless): set ``TI_LOG_LEVEL=warn`` (or pass ``log_level``) to see them.
     """
     import taichi as ti  # imported here: `import tifusion` (and numpy-only CLI commands) stay Taichi-free
 
     if arch not in ("auto", "cuda", "cpu"):
         raise ValueError(f"tifusion.init: arch must be 'auto', 'cuda' or 'cpu', not {arch!r}")
-    opts = dict(debug=debug, fast_math=not debug, default_fp=ti.f32, default_ip=ti.i32,
-                offline_cache=True, log_level=ti.WARN)
+    opts = dict(debug=debug, fast_math=not debug, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True)
+    if not os.environ.get("TI_LOG_LEVEL"):
+        # Taichi's compile-time warnings (the first run of every kernel) are about the package's
+        # own kernels, known and harmless (e.g. Taichi 1.7's "Field index ... not int32" on every
+        # ti.activate), and would bury a user's progress bar: errors only, unless TI_LOG_LEVEL
+        # (e.g. "warn") or a log_level argument asks for more.
+        opts["log_level"] = ti.ERROR
     opts.update(kwargs)
     chosen = arch
     if arch in ("auto", "cuda"):

@@ -327,6 +327,7 @@ class SurfelFusion:
         self._last_reinit = 0
         #: (frame index, reason) of the frames ``process`` skipped (too little foreground).
         self.skipped = []
+        self._pending_out = None          # the dict of a process(finish=False) left to finish_frame
         #: reinitialisations so far (one per ``reinit_log`` entry).
         self.reinitialisations = 0
 
@@ -386,16 +387,23 @@ class SurfelFusion:
         warp_counted(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, g.dq,
                      s.live_pos_conf, s.live_normal_radius, s.count, g.ref_pos, g.live_pos, g.count)
 
-    def process(self, frame) -> dict:
+    def process(self, frame, finish: bool = True) -> dict:
         """Advance one frame; returns a dict of per-stage milliseconds and counts.
 
         A frame with too little foreground (``pipeline.min_foreground_fraction``) leaves the
         model as it was: the dict then has ``skipped`` (the reason), and ``self.skipped`` lists it.
+
+        ``finish=False`` (a caller that queues more work on the frame, as ``Reconstructor`` does
+        with the body): the graph growth's result may stay unread and the device unsynced, so the
+        host goes on while the device samples; ``nodes`` and ``dropped_nodes`` of the dict are then
+        None until ``finish_frame()`` (which the caller must call; any later engine call that
+        needs them calls it too) fills them in the same dict.
         """
         from tifusion.solvers.preprocess import preprocess
 
         if getattr(self, "_released", False):
             raise RuntimeError("SurfelFusion.process: this engine was released (release())")
+        self.finish_frame()
         if not self._built:
             if self.intrinsics is None:
                 raise ValueError("SurfelFusion: intrinsics are needed (pass them to the constructor)")
@@ -410,6 +418,13 @@ class SurfelFusion:
         preprocess(self.frame, self.config.preprocess)
         sync()
         tm["preprocess"] = time.perf_counter() - t00
+        t1 = time.perf_counter()
+        if self.t > 0:
+            # queued before the foreground read, so the host launches it while the device
+            # preprocesses; it writes only the ICP's own fields, so a frame skipped below is
+            # left as it was all the same
+            s = self.surfels
+            self.icp.solve(s.live_pos_conf, s.live_normal_radius, s.count, self.frame)
         fg = int(self.frame.n_foreground[None])
         need = self.config.pipeline.min_foreground_fraction * self.frame.height * self.frame.width
         if fg < max(need, 1.0):
@@ -429,9 +444,7 @@ class SurfelFusion:
             sync()
             tm["first_frame"] = time.perf_counter() - t1
         else:
-            t1 = time.perf_counter()
             s = self.surfels
-            self.icp.solve(s.live_pos_conf, s.live_normal_radius, s.count, self.frame)
             self._fold.fold_and_warp(self.graph, self.icp.transform, self.surfels)
             sync()
             tm["rigid_icp"] = time.perf_counter() - t1
@@ -450,8 +463,13 @@ class SurfelFusion:
             counts = [int(pk[_PACK_SURFELS]), int(pk[_PACK_NODES]), int(pk[_PACK_DROPPED_SURFELS]),
                       int(pk[_PACK_DROPPED_NODES])]
             if count:
-                self.builder.grow(start, count, node_init=self._node_init)             # one host read
-                counts[1], counts[3] = self.builder.last_counts
+                # one host read; left for finish_frame when the caller has more to queue
+                defer = not finish and self.builder.can_defer(count)
+                self.builder.grow(start, count, node_init=self._node_init, defer=defer)
+                if defer:
+                    counts[1] = counts[3] = None
+                else:
+                    counts[1], counts[3] = self.builder.last_counts
                 from tifusion.solvers.warp import warp_nodes_counted, warp_surfels
 
                 warp_surfels(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, self.graph.dq,
@@ -471,25 +489,48 @@ class SurfelFusion:
         if counts is None:                    # first frame, reinitialisation: read them afresh
             self._counts_kernel.gather(self.surfels, self.graph, self._counts)
             counts = [int(v) for v in self._counts.to_numpy()]               # one host read
-        ti.sync()
+        pending = counts[1] is None
+        if not pending:
+            ti.sync()
         tm["total"] = time.perf_counter() - t0
         out = {k: 1e3 * v for k, v in tm.items()}
         n_s, n_n, d_s, d_n = counts
         out.update(frame=self.t, surfels=n_s, nodes=n_n, dropped_surfels=d_s, dropped_nodes=d_n)
         if self.t > 0 and not (self.reinit_log and self.reinit_log[-1][0] == self.t):
             out.update(append_start=start, append_count=count)     # the rows fusion appended
-        for key, what, cap in (("dropped_surfels", "surfels", self.config.capacity.surfels),
-                               ("dropped_nodes", "nodes", self.config.capacity.nodes)):
-            before = self.timings[-1][key] if self.timings else 0
-            if out[key] > before:
-                log.warning("frame %d: %d new %s did not fit the capacity of %d and were dropped "
-                            "(capacity.%s; %d dropped so far)", self.t, out[key] - before, what, cap, what,
-                            out[key])
+        self._log_drops(out, ("surfels",) if pending else ("surfels", "nodes"))
         if self.reinit_log and self.reinit_log[-1][0] == self.t:
             out["reinit_reason"] = self.reinit_log[-1][1]
         self.timings.append(out)
+        self._pending_out = out if pending else None
         self.t += 1
         return out
+
+    def finish_frame(self) -> None:
+        """Complete the last ``process(frame, finish=False)``: read the graph growth's result
+        (one host read, ``GraphBuilder.finish_pending``) into its dict's ``nodes`` and
+        ``dropped_nodes``. Nothing to do (no read) when nothing is pending."""
+        out = self._pending_out
+        if out is None:
+            return
+        self._pending_out = None
+        self.builder.finish_pending()
+        out["nodes"], out["dropped_nodes"] = self.builder.deferred_counts
+        self._log_drops(out, ("nodes",))
+
+    def _log_drops(self, out: dict, what: tuple) -> None:
+        """Warn when frame ``out`` dropped surfels / nodes the capacity had no room for (its
+        counters against the previous frame's)."""
+        i = len(self.timings) - 1
+        if self.timings and self.timings[-1] is out:
+            i -= 1
+        for name in what:
+            key, cap = f"dropped_{name}", getattr(self.config.capacity, name)
+            before = self.timings[i][key] if i >= 0 else 0
+            if out[key] > before:
+                log.warning("frame %d: %d new %s did not fit the capacity of %d and were dropped "
+                            "(capacity.%s; %d dropped so far)", out["frame"], out[key] - before, name, cap, name,
+                            out[key])
 
     def _solver_options(self):
         """The warp solver's options for this frame: SurfelWarp's confidence gate from
@@ -538,6 +579,7 @@ class SurfelFusion:
         graph left uncovered, resample the graph from all of them with identity transforms and
         recompute their node neighbours. Drift and surfels left
         behind by lost tracking do not outlive it."""
+        self.finish_frame()
         self._reinit.mark(self.surfels, self._keep, self.t)
         self.surfels.compact(self._keep)
         self.fuser.append_uncovered(self.t)     # what the old graph could not cover joins now
@@ -564,6 +606,7 @@ class SurfelFusion:
         later engine in the same Taichi runtime (``tifusion.fields.sparse``: sparse grids must
         have low SNode ids, so a runtime can only create a few engines' worth). The engine must
         not process frames afterwards; its fields stay readable."""
+        self.finish_frame()
         if self._built:
             self.graph.release_sparse()
             self.builder.knn.grid.release()
@@ -603,6 +646,7 @@ class SurfelFusion:
         Sizes: surfel rows (count, ...) and node rows (node count, ...); shapes and units as in
         the containers' ``to_numpy``.
         """
+        self.finish_frame()
         c = {"t": int(self.t), "last_reinit": int(self._last_reinit), "unexplained": float(self.unexplained),
              "reinitialisations": int(self.reinitialisations),
              "reinit_log": [[int(t), str(r)] for t, r in self.reinit_log],
@@ -651,6 +695,9 @@ class SurfelFusion:
             if self.intrinsics is None:
                 raise ValueError("SurfelFusion.load_state_dict: intrinsics are needed (pass them to the constructor)")
             self._build(self.intrinsics)
+        self._pending_out = None                 # a frame of the state replaced: nothing to finish
+        if self._built:
+            self.builder.discard_pending()
         if d["built"]:
             s = dict(d["surfels"])
             counters = {name: int(s.pop(name, 0)) for name in _SURFEL_COUNTERS}
