@@ -19,6 +19,7 @@ drained pipeline; every other frame therefore runs without those syncs, and its 
 
 import argparse
 import json
+import os
 import pathlib
 import statistics
 import sys
@@ -33,7 +34,9 @@ class LaunchCounter:
     spent blocked in those reads and in ``ti.sync`` (``wait_s``: the device's backlog at each
     wait; the rest of a frame's wall time is the host's own work, launches included), and the
     seconds it spent inside the launch calls (``launch_s``: argument handling and the enqueueing
-    of each task; the rest of its own work is the package's Python and numpy)."""
+    of each task; the rest of its own work is the package's Python and numpy). ``wait_by_site``:
+    the blocked seconds by the read's or sync's caller ("file.py:function"), to tell which read
+    waits for the device."""
 
     def __init__(self):
         import taichi
@@ -43,10 +46,12 @@ class LaunchCounter:
 
         self.launches = self.reads = 0
         self.wait_s = self.launch_s = 0.0
+        self.wait_by_site = {}
         self.on = False
         call = kernel_impl.Kernel.__call__
         counter = self
         clock = time.perf_counter
+        taichi_dir = os.path.dirname(taichi.__file__)
 
         def counted_call(kself, *a, **k):
             if not counter.on:
@@ -89,7 +94,14 @@ class LaunchCounter:
                 try:
                     return orig(*a, **k)
                 finally:
-                    counter.wait_s += time.perf_counter() - t0
+                    dt = time.perf_counter() - t0
+                    counter.wait_s += dt
+                    f = sys._getframe(1)
+                    while f.f_back is not None and f.f_code.co_filename.startswith(taichi_dir):
+                        f = f.f_back          # Taichi's own callers (a field write reads too)
+                    code = f.f_code
+                    site = f"{os.path.basename(code.co_filename)}:{code.co_name}"
+                    counter.wait_by_site[site] = counter.wait_by_site.get(site, 0.0) + dt
                     counter.on = True
             return wrapper
 

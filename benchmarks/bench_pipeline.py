@@ -119,6 +119,7 @@ def main(argv=None):
     counter = LaunchCounter()
     synced, plain, launches, reads, first = [], [], [], [], None
     waits = []          # unsynced frames: ms the host spent blocked in reads and syncs
+    wait_sites = {}     # the same summed over those frames, by the read's or sync's caller
     in_launches = []    # unsynced frames: ms the host spent inside kernel launch calls
     peak = 0.0
     prof = None
@@ -154,6 +155,7 @@ def main(argv=None):
         rec.engine.profile = not unsynced
         counter.launches = counter.reads = 0
         counter.wait_s = counter.launch_s = 0.0
+        counter.wait_by_site = {}
         counter.on = True
         t0 = time.perf_counter()
         info = rec.process(fr)
@@ -175,6 +177,8 @@ def main(argv=None):
             if unsynced:
                 waits.append(1e3 * counter.wait_s)
                 in_launches.append(1e3 * counter.launch_s)
+                for site, sec in counter.wait_by_site.items():
+                    wait_sites[site] = wait_sites.get(site, 0.0) + 1e3 * sec
         if i % 25 == 0 and arch == "cuda":
             m = gpu_memory_mb()
             if m is not None:
@@ -214,6 +218,9 @@ def main(argv=None):
         ln = statistics.median(in_launches)
         print(f"  of which inside the {statistics.median(launches):.0f} kernel launch calls {ln:.2f} ms (arguments, "
               f"each task's enqueueing), the rest {frame_ms - w - ln:.2f} ms (the package's Python and numpy)")
+        print("| host blocked, by the read's or sync's caller | mean ms a frame |\n|---|---:|")
+        for site, ms in sorted(wait_sites.items(), key=lambda kv: -kv[1]):
+            print(f"| `{site}` | {ms / len(waits):.3f} |")
     print(f"surfels {last.get('surfels')}, nodes {last.get('nodes')}; body status counts {status}")
     if peak:
         print(f"peak GPU memory of the process (nvidia-smi) {peak:.0f} MiB")
@@ -238,7 +245,8 @@ def main(argv=None):
                "launches_per_frame": statistics.median(launches), "reads_per_frame": statistics.median(reads),
                "first_frame_s": first / 1e3,
                "host_blocked_ms_unsynced": statistics.median(waits) if waits else None,
-               "host_in_launches_ms_unsynced": statistics.median(in_launches) if in_launches else None, "peak_gpu_mib": peak or None, "status_counts": status,
+               "host_in_launches_ms_unsynced": statistics.median(in_launches) if in_launches else None,
+               "host_blocked_ms_by_site_unsynced": {k: v / len(waits) for k, v in wait_sites.items()} if waits else None, "peak_gpu_mib": peak or None, "status_counts": status,
                "surfels": last.get("surfels"), "nodes": last.get("nodes"),
                "per_frame": [{k: v for k, v in r.items() if isinstance(v, (int, float))} for r in synced + plain]}
         pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
