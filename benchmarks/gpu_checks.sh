@@ -72,12 +72,25 @@ TI_OFFLINE_CACHE_FILE_PATH=/tmp/tifusion_base_cache PYTHONPATH="$BASE_SITE:${PYT
 P2=$!
 fi
 wait $P1
-grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -16
+grep -v -E "$F" "$OUT/bench_pipeline.txt" | tail -26
 if [ $PEERS = 2 ]; then
 wait $P2
 step "the baseline build in $BASE_SITE"
 grep -v -E "$F" "$OUT/bench_pipeline_baseline.txt" | tail -16
 fi
+fi
+
+if want scans0; then
+step "the same with the node queries and edges by the index and the ring search (TIFUSION_NODE_SCAN=0 TIFUSION_EDGE_SCAN=0: the growth read waits again; the scans' baseline)"
+TIFUSION_NODE_SCAN=0 TIFUSION_EDGE_SCAN=0 timeout $(lim 200) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_scans0.json" > "$OUT/bench_pipeline_scans0.txt" 2>&1
+grep -v -E "$F" "$OUT/bench_pipeline_scans0.txt" | tail -26
+fi
+
+if want trace; then
+step "the device's timeline without the kernel profiler (CUPTI through PyTorch's profiler; kernels cached)"
+timeout $(lim 150) python3 benchmarks/trace_device.py --seq "$SEQ" --frames 12 --top 30 > "$OUT/trace_device.txt" 2>&1
+grep -v -E "$F" "$OUT/trace_device.txt" | tail -50
 fi
 
 if want unfused; then
