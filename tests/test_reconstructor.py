@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 from test_surfels_graph import check_edges, check_surfel_nodes
 
 from tifusion import SMPLModel
@@ -105,47 +104,34 @@ def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path, caplog):
 def test_growth_read_deferred_past_the_body(body, tmp_path):
     """With the node and edge scans (CUDA's default, forced here) the engine leaves each growth
     call's result unread while the body is tracked (the device samples nodes while the host
-    queues the body's work) and reads it after the body's read: the same body, surfels, graph
-    and per-frame counts as reading it at once."""
+    queues the body's work) and reads it after the body's read: each frame's dict then holds the
+    graph's counts, and the edges and the grown rows' surfel nodes are those of cKDTree. (That a
+    deferred growth call gives the reading call's graph: ``test_node_scan_matches_the_index``.)"""
     seq_path = tmp_path / "seq"
     generate(seq_path, SynthOptions(frames=4, width=160, height=120, motion="wave", seed=5), model=body,
              progress=False)
     seq = open_sequence(seq_path)
-    runs = []
-    for defer in (False, True):
-        r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
+    r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
+    try:
+        frames = list(seq.frames())
+        r.process(frames[0])                              # builds the engine and the body solvers
+        b = r.engine.builder
+        b.node_scan = b.edge_scan = True
         seen = []
-        try:
-            frames = list(seq.frames())
-            r.process(frames[0])                          # builds the engine and the body solvers
-            b = r.engine.builder
-            b.node_scan = b.edge_scan = True
-            if not defer:
-                b.can_defer = lambda count: False
-            track = r._fitter.track
-            r._fitter.track = lambda *a, **k: seen.append(b.pending) or track(*a, **k)
-            infos = [r.process(f) for f in frames[1:]]
+        track = r._fitter.track
+        r._fitter.track = lambda *a, **k: seen.append(b.pending) or track(*a, **k)
+        grew = []
+        for f in frames[1:]:
+            info = r.process(f)
             assert not b.pending and r.engine._pending_out is None
-            d, g = r.surfels.to_numpy(), r.engine.graph.to_numpy()
-            runs.append((r.body_arrays(), d, g, [(i["surfels"], i["nodes"], i["dropped_nodes"]) for i in infos]))
-            # the edges and the last growth call's surfel nodes, against cKDTree
-            check_edges(g, b.options.max_edge_length)
-            last = infos[-1]
-            rows = np.arange(last["append_start"], last["append_start"] + last["append_count"])
-            check_surfel_nodes(d, g, rows)
-        finally:
-            r.release()
-        grew = [i.get("append_count", 0) > 0 for i in infos]
-        assert any(grew)
-        assert seen == ([False] * len(grew) if not defer else grew)
-    # the same frames; the engine's float atomics make two runs of one code differ in the last
-    # bits on the CPU (~2e-5 m in the surfels after 4 frames), so within that
-    (ba, sa, ga, ca), (bb, sb, gb, cb) = runs
-    assert all(n is not None for _, n, _ in cb)
-    np.testing.assert_allclose(np.array(cb, float), np.array(ca, float), rtol=0.02)
-    for key in ("poses", "trans", "joints", "betas"):
-        np.testing.assert_allclose(bb[key], ba[key], atol=1e-3)
-    for d_a, d_b, key in ((sa, sb, "ref_pos_conf"), (ga, gb, "ref_pos")):
-        pa, pb = d_a[key][:, :3].astype(np.float64), d_b[key][:, :3].astype(np.float64)
-        near = cKDTree(pa).query(pb)[0]
-        assert np.mean(near < 1e-3) >= 0.98, (key, np.mean(near < 1e-3))
+            g = r.engine.graph
+            assert (info["nodes"], info["dropped_nodes"]) == (g.node_count(), int(g.dropped[None]))
+            grew.append(info.get("append_count", 0) > 0)
+        assert any(grew) and seen == grew           # pending while the body was tracked, where it grew
+        d, g = r.surfels.to_numpy(), r.engine.graph.to_numpy()
+        check_edges(g, b.options.max_edge_length)
+        rows = np.arange(info["append_start"], info["append_start"] + info["append_count"])
+        assert len(rows)
+        check_surfel_nodes(d, g, rows)
+    finally:
+        r.release()
