@@ -450,7 +450,7 @@ class GraphBuilder:
 
     def index_loaded(self, count: int) -> None:
         """The node index and the graph were restored (``from_numpy``) holding ``count`` nodes."""
-        self._pending = False
+        self.discard_pending()
         self._index_count = self._nodes_host = int(count)
 
     def discard_pending(self) -> None:
@@ -504,7 +504,7 @@ class GraphBuilder:
         if defer:
             # the edges follow on the device when nodes were added; the result waits for
             # finish_pending (the next call that needs it, or the caller's)
-            self._kernel_node_edges_scan(float(self.options.max_edge_length) ** 2, self.edge_chunks, 1)
+            self.update_edges(_gated=True)
             self._pending = True
             cap = int(self.graph.capacity)
             self._nodes_bound = cap if known < 0 else min(cap, known + count)
@@ -555,17 +555,18 @@ class GraphBuilder:
             self.update_surfel_nodes(start, count)
         return out
 
-    def update_edges(self, chunks: int | None = None) -> None:
+    def update_edges(self, chunks: int | None = None, _gated: bool = False) -> None:
         """Every node's 8 nearest other nodes closer than ``max_edge_length`` (one launch;
         ``edge_scan`` picks the way, not the result). With the scan, ``chunks`` (1 to
         ``edge_chunks``, default ``edge_chunks``) splits each node's search. Clobbers the
-        sampler's scratch."""
+        sampler's scratch. ``_gated`` (a deferred sampling call's): only when that call added
+        nodes, decided on the device."""
         max_d2 = float(self.options.max_edge_length) ** 2
         if self.edge_scan:
             n_ch = self.edge_chunks if chunks is None else int(chunks)
             if not 1 <= n_ch <= self.edge_chunks:
                 raise ValueError(f"GraphBuilder.update_edges: chunks must be 1..{self.edge_chunks}, not {chunks}")
-            self._kernel_node_edges_scan(max_d2, n_ch, 0)
+            self._kernel_node_edges_scan(max_d2, n_ch, int(_gated))
         else:
             self._kernel_node_edges(max_d2)
 
@@ -580,14 +581,13 @@ class GraphBuilder:
         if count == 0:
             return
         s = self.surfels
-        if self._pending and self.knn.scan_fits(count):
-            # the node count is on the device only: scan up to the host's bound, stop at the count
-            self.knn.query_range_scan(self.graph.ref_pos, self._nodes_bound, s.ref_pos_conf, start, count,
-                                      s.node_ids, s.node_weights, s.scratch_dist, s.scratch_flag,
-                                      count_field=self.graph.count)
-        elif self.node_scan and self.knn.scan_fits(count):
-            self.knn.query_range_scan(self.graph.ref_pos, self.node_count_known(), s.ref_pos_conf, start, count,
-                                      s.node_ids, s.node_weights, s.scratch_dist, s.scratch_flag)
+        if self.node_scan and self.knn.scan_fits(count):
+            # with a deferred sampling call the node count is on the device only: scan up to the
+            # host's bound and stop at the device's count
+            n, on_device = ((self._nodes_bound, self.graph.count) if self._pending
+                            else (self.node_count_known(), None))
+            self.knn.query_range_scan(self.graph.ref_pos, n, s.ref_pos_conf, start, count, s.node_ids,
+                                      s.node_weights, s.scratch_dist, s.scratch_flag, count_field=on_device)
         else:
             if self.node_scan:
                 self.ensure_index()
