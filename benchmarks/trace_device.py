@@ -19,6 +19,7 @@ import argparse
 import collections
 import json
 import pathlib
+import re
 import statistics
 import sys
 import time
@@ -132,6 +133,17 @@ def main(argv=None):
     ranked = sorted(per_name.items(), key=lambda kv: -kv[1][0])
     for name, (tot, cnt) in ranked[:args.top]:
         print(f"| `{name[:90]}` | {tot / n:.1f} | {cnt / n:.1f} | {tot / max(cnt, 1):.2f} |")
+    # by Taichi kernel: a task's name is the kernel's, then ``_kernel_<k>_<type>``
+    per_kernel = collections.defaultdict(lambda: [0.0, 0, set()])
+    for name, (tot, cnt) in per_name.items():
+        base = re.sub(r"_kernel_\d+_[a-z_]+$", "", name) if "_kernel_" in name else name
+        pk = per_kernel[base]
+        pk[0] += tot
+        pk[1] += cnt
+        pk[2].add(name)
+    print("\n| kernel (by tasks a frame) | tasks a frame | distinct tasks | µs a frame |\n|---|---:|---:|---:|")
+    for base, (tot, cnt, names) in sorted(per_kernel.items(), key=lambda kv: -kv[1][1])[:args.top]:
+        print(f"| `{base[:70]}` | {cnt / n:.1f} | {len(names)} | {tot / n:.1f} |")
     dur = [b - a for a, b, _, _ in dev if any(s <= a < e for s, e, _ in marks)]
     if dur:
         for lim in (3, 5, 10, 20, 50):
