@@ -434,34 +434,38 @@ class RigidICP:
         #: 0-D i32 standing in for the count field when the count comes as a Python int.
         self._no_count = ti.field(ti.i32, shape=())
 
+        #: 4×4 f32: the solve's starting transform (``solve``'s ``initial``; the identity unless
+        #: given), read by the iteration kernels from the device (no matrix argument: their
+        #: launches stay on the fast path).
+        self.initial = ti.Matrix.field(4, 4, ti.f32, shape=())
         self.transform[None] = np.eye(4, dtype=np.float32)
+        self.initial[None] = np.eye(4, dtype=np.float32)
+        self._initial_identity = True
 
     # ------------------------------------------------------------------------ kernels
 
     @ti.kernel
     def _kernel_iterate(self, pos: ti.template(), nrm: ti.template(), count_field: ti.template(),
                         count_arg: ti.i32, use_field: ti.template(), frame: ti.template(),
-                        it: ti.i32, init_R: ti.types.matrix(3, 3, ti.f32), init_t: ti.types.vector(3, ti.f32),
-                        max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
+                        it: ti.i32, max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
                         robust_scale: ti.f32, min_corr: ti.i32, robust: ti.template()):
         """One Gauss–Newton iteration (module docstring); ``it`` = 0 starts a solve from init."""
-        self._func_iterate(pos, nrm, count_field, count_arg, use_field, frame, it, init_R, init_t, max_dist,
-                           min_dot, c_min, only_fg, robust_scale, min_corr, robust)
+        self._func_iterate(pos, nrm, count_field, count_arg, use_field, frame, it, max_dist, min_dot, c_min,
+                           only_fg, robust_scale, min_corr, robust)
 
     @ti.kernel
     def _kernel_iterations(self, pos: ti.template(), nrm: ti.template(), count_field: ti.template(),
                            count_arg: ti.i32, use_field: ti.template(), frame: ti.template(),
-                           it0: ti.i32, init_R: ti.types.matrix(3, 3, ti.f32), init_t: ti.types.vector(3, ti.f32),
-                           max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
+                           it0: ti.i32, max_dist: ti.f32, min_dot: ti.f32, c_min: ti.f32, only_fg: ti.i32,
                            robust_scale: ti.f32, min_corr: ti.i32, robust: ti.template(), n: ti.template()):
         """Iterations it0 … it0 + n − 1 in one launch (``_kernel_iterate``'s tasks, unrolled)."""
         for k in ti.static(range(n)):
-            self._func_iterate(pos, nrm, count_field, count_arg, use_field, frame, it0 + k, init_R, init_t,
-                               max_dist, min_dot, c_min, only_fg, robust_scale, min_corr, robust)
+            self._func_iterate(pos, nrm, count_field, count_arg, use_field, frame, it0 + k, max_dist, min_dot,
+                               c_min, only_fg, robust_scale, min_corr, robust)
 
     @ti.func
     def _func_iterate(self, pos: ti.template(), nrm: ti.template(), count_field: ti.template(), count_arg,
-                      use_field: ti.template(), frame: ti.template(), it, init_R, init_t, max_dist, min_dot,
+                      use_field: ti.template(), frame: ti.template(), it, max_dist, min_dot,
                       c_min, only_fg, robust_scale, min_corr, robust: ti.template()):
         """``_kernel_iterate``'s body: top-level loops (the caller's tasks) and one serial part."""
         LANES = ti.static(self.lanes)
@@ -469,8 +473,10 @@ class RigidICP:
         for lane in range(LANES):
             acc = ti.Vector.zero(ti.f64, N_ACC)
             if it == 0 or self.active[None] != 0:
-                R = init_R
-                t = init_t
+                T0 = self.initial[None]
+                R = ti.Matrix([[T0[0, 0], T0[0, 1], T0[0, 2]], [T0[1, 0], T0[1, 1], T0[1, 2]],
+                               [T0[2, 0], T0[2, 1], T0[2, 2]]])
+                t = ti.Vector([T0[0, 3], T0[1, 3], T0[2, 3]])
                 if it != 0:
                     T = self.transform[None]
                     R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]],
@@ -512,10 +518,7 @@ class RigidICP:
                 ti.atomic_add(self._acc[k], part)
         # 3. serial: normal equations, step, composition, flags
         if it == 0:
-            self.transform[None] = ti.Matrix([[init_R[0, 0], init_R[0, 1], init_R[0, 2], init_t[0]],
-                                              [init_R[1, 0], init_R[1, 1], init_R[1, 2], init_t[1]],
-                                              [init_R[2, 0], init_R[2, 1], init_R[2, 2], init_t[2]],
-                                              [0.0, 0.0, 0.0, 1.0]])
+            self.transform[None] = self.initial[None]
             self.status[None] = 0
             self.iterations[None] = 0
             self.steps[None] = 0
@@ -610,6 +613,11 @@ class RigidICP:
                 _func_store_xyz(nrm, i, R @ _func_xyz(nrm[i]))
 
     @ti.kernel
+    def _kernel_set_initial(self, R: ti.types.matrix(3, 3, ti.f32), t: ti.types.vector(3, ti.f32)):
+        self.initial[None] = ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], t[0]], [R[1, 0], R[1, 1], R[1, 2], t[1]],
+                                        [R[2, 0], R[2, 1], R[2, 2], t[2]], [0.0, 0.0, 0.0, 1.0]])
+
+    @ti.kernel
     def _kernel_set_transform(self, R: ti.types.matrix(3, 3, ti.f32), t: ti.types.vector(3, ti.f32)):
         self.transform[None] = ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], t[0]], [R[1, 0], R[1, 1], R[1, 2], t[1]],
                                           [R[2, 0], R[2, 1], R[2, 2], t[2]], [0.0, 0.0, 0.0, 1.0]])
@@ -660,17 +668,22 @@ class RigidICP:
         self._check_fields(surfel_pos, surfel_normal)
         if not getattr(frame, "intrinsics_set", True):
             raise ValueError("RigidICP.solve: the frame has no intrinsics (Frame.set_intrinsics)")
-        R0, t0 = self._split_transform(np.eye(4) if initial is None else initial, "solve")
+        if initial is not None:
+            self._kernel_set_initial(*self._split_transform(initial, "solve"))
+            self._initial_identity = False
+        elif not self._initial_identity:
+            self._kernel_set_initial(*self._split_transform(np.eye(4), "solve"))
+            self._initial_identity = True
         cf, carg, use_field = self._count_source(count)
         robust = ROBUST_KINDS[o.robust]
         args = (float(o.max_distance), float(o.min_normal_dot), float(o.min_confidence), int(bool(o.only_foreground)),
                 float(o.robust_scale), int(o.min_correspondences), robust)
         n = int(o.iterations)
         if 0 < n <= MAX_UNROLLED_ITERATIONS and self.unroll:
-            self._kernel_iterations(surfel_pos, surfel_normal, cf, carg, use_field, frame, 0, R0, t0, *args, n)
+            self._kernel_iterations(surfel_pos, surfel_normal, cf, carg, use_field, frame, 0, *args, n)
             return self.transform
         for it in range(n):                                  # launches only, no host read
-            self._kernel_iterate(surfel_pos, surfel_normal, cf, carg, use_field, frame, it, R0, t0, *args)
+            self._kernel_iterate(surfel_pos, surfel_normal, cf, carg, use_field, frame, it, *args)
         return self.transform
 
     def result(self) -> RigidICPResult:
