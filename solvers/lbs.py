@@ -207,13 +207,201 @@ def _kernel_params_from_vector(body: ti.template(), x: ti.template()):
 
 
 @ti.func
+def _func_skin_vertex(body: ti.template(), i):
+    """Vertex i of ``_func_lbs`` stage 3: shape blend, pose blend, skinning."""
+    K = ti.static(body.num_joints)
+    B = ti.static(body.num_betas)
+    S = ti.static(body.max_influences)
+    v = body.v_template[i]
+    for b in range(B):
+        v += body.betas[b] * body.shapedirs[b, i]
+    body.v_shaped[i] = v
+    if ti.static(body.has_posedirs):
+        for j in range(1, K):
+            Rj = body.rot_local[j]
+            for r, c in ti.static(ti.ndrange(3, 3)):
+                v += (Rj[r, c] - (1.0 if r == c else 0.0)) * body.posedirs[9 * (j - 1) + 3 * r + c, i]
+    body.v_rest_posed[i] = v
+    x = ti.Vector([0.0, 0.0, 0.0])
+    for s in range(S):
+        k = body.skin_joint[s, i]
+        if k >= 0:
+            G = body.transforms[k]
+            x += body.skin_weight[s, i] * (ti.Vector([G[0, 0] * v[0] + G[0, 1] * v[1] + G[0, 2] * v[2] + G[0, 3],
+                                                      G[1, 0] * v[0] + G[1, 1] * v[1] + G[1, 2] * v[2] + G[1, 3],
+                                                      G[2, 0] * v[0] + G[2, 1] * v[1] + G[2, 2] * v[2] + G[2, 3]]))
+    body.vertices[i] = x
+
+
+@ti.func
+def _func_vertex_normal(body: ti.template(), i):
+    """Vertex i of ``_func_lbs`` stage 4: the unit normal of the posed mesh."""
+    nrm = ti.Vector([0.0, 0.0, 0.0])
+    for q in range(body.vf_indptr[i], body.vf_indptr[i + 1]):
+        f = body.faces[body.vf_faces[q]]
+        a = body.vertices[f[0]]
+        nrm += (body.vertices[f[1]] - a).cross(body.vertices[f[2]] - a)
+    body.normals[i] = nrm / ti.max(nrm.norm(), 1e-20)
+
+
+@ti.func
+def _func_column_axis(body: ti.template(), q):
+    """Pose column q of ``_func_lbs_jacobian`` stage 1: world axis and ∂R_local."""
+    j = q // 3
+    c = q % 3
+    e = ti.Vector([ti.cast(c == 0, ti.f32), ti.cast(c == 1, ti.f32), ti.cast(c == 2, ti.f32)])
+    w_local = ti_so3_left_jacobian(body.pose[j]) @ e
+    Rp = ti.Matrix.identity(ti.f32, 3)
+    p = body.parents[j]
+    if p >= 0:
+        Rp = body.rot_global[p]
+    body.axis_world[q] = Rp @ w_local
+    body.drot_local[q] = ti_skew(w_local) @ body.rot_local[j]
+
+
+@ti.func
+def _func_beta_chain(body: ti.template(), b):
+    """β_b of ``_func_lbs_jacobian`` stage 2: ∂P_k/∂β_b down the tree, then ∂t_k/∂β_b."""
+    K = ti.static(body.num_joints)
+    for j in range(K):
+        p = body.parents[j]
+        d = body.joint_shapedirs[b, j]
+        if p >= 0:
+            d = body.rot_global[p] @ (body.joint_shapedirs[b, j] - body.joint_shapedirs[b, p]) \
+                + body.jac_joints_betas[b, p]
+        body.jac_joints_betas[b, j] = d
+        body.dtrans_dbeta[b, j] = d - body.rot_global[j] @ body.joint_shapedirs[b, j]
+
+
+@ti.func
+def _func_joint_column(body: ti.template(), q, k):
+    """(q, k) of ``_func_lbs_jacobian`` stage 3: ∂(posed joint k)/∂θ_q."""
+    j = q // 3
+    val = ti.Vector([0.0, 0.0, 0.0])
+    for d in range(body.chain_len[k] - 1):
+        if body.chain[k, d] == j:
+            val = body.axis_world[q].cross(body.joints[k] - body.joints[j])
+    body.jac_joints_pose[q, k] = val
+
+
+@ti.func
+def _func_vertex_jacobian(body: ti.template(), i):
+    """Vertex i of ``_func_lbs_jacobian`` stage 4: ∂v_i/∂θ and ∂v_i/∂β."""
+    K = ti.static(body.num_joints)
+    B = ti.static(body.num_betas)
+    S = ti.static(body.max_influences)
+    for q in range(3 * K):
+        body.jac_pose[q, i] = ti.Vector([0.0, 0.0, 0.0])
+    t = body.trans[None]
+    vb = body.v_rest_posed[i]
+    Rb = ti.Matrix.zero(ti.f32, 3, 3)
+    for s in range(S):
+        k = body.skin_joint[s, i]
+        if k >= 0:
+            w = body.skin_weight[s, i]
+            Rk = body.rot_global[k]
+            G = body.transforms[k]
+            u = Rk @ vb + ti.Vector([G[0, 3], G[1, 3], G[2, 3]]) - t
+            Rb += w * Rk
+            for d in range(body.chain_len[k]):
+                j = body.chain[k, d]
+                rel = w * (u - (body.joints[j] - t))
+                for c in ti.static(range(3)):
+                    body.jac_pose[3 * j + c, i] += body.axis_world[3 * j + c].cross(rel)
+    if ti.static(body.has_posedirs):
+        for j in range(1, K):
+            for c in ti.static(range(3)):
+                dR = body.drot_local[3 * j + c]
+                dv = ti.Vector([0.0, 0.0, 0.0])
+                for r, cc in ti.static(ti.ndrange(3, 3)):
+                    dv += dR[r, cc] * body.posedirs[9 * (j - 1) + 3 * r + cc, i]
+                body.jac_pose[3 * j + c, i] += Rb @ dv
+    for b in range(B):
+        acc = Rb @ body.shapedirs[b, i]
+        for s in range(S):
+            k = body.skin_joint[s, i]
+            if k >= 0:
+                acc += body.skin_weight[s, i] * body.dtrans_dbeta[b, k]
+        body.jac_betas[b, i] = acc
+
+
+@ti.func
 def ti_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.template()):
-    """``pose_from_vector``'s stages for a caller's kernel, called at its top level (their loops
-    run as that kernel's parallel tasks); ``jacobian`` a Python bool."""
-    _func_params_from_vector(body, x)
-    _func_lbs(body)
-    if ti.static(jacobian):
-        _func_lbs_jacobian(body)
+    """``pose_from_vector``'s work for a caller's kernel, called at its top level; ``jacobian`` a
+    Python bool. What ``_func_params_from_vector``, ``_func_lbs`` and (``jacobian``)
+    ``_func_lbs_jacobian`` compute, each element with the same float32 operations in the same
+    order, in four top-level loops (four device tasks instead of nine, or five without the
+    Jacobians; each task reads only what earlier tasks wrote):
+
+    1. over max(K, B + 1): θ_j, β_b and t from ``x``, and for j < K the rest joint J_j(β) and
+       R(θ_j), with β and θ_j read from ``x`` itself (the β field is written in this task);
+    2. over K: the kinematic chain;
+    3. over N (+ B + 3K with the Jacobians): vertex i's shape and pose blend and skinning;
+       ∂P_k/∂β_b and ∂t_k/∂β_b down the tree (one thread per b); the world axis and ∂R_local
+       of pose column q;
+    4. over N (+ 3K·K with the Jacobians): vertex i's normal and its θ and β Jacobians; the
+       posed joints w.r.t. θ, one thread per (column, joint).
+
+    The world axes are computed from the stored world rotations (task 3), not inside the chain
+    walk of task 2: any further use of the walk's running rotation changes how LLVM groups and
+    fuses its sums under fast math, and the chain's outputs then differ from ``lbs_forward``'s
+    in the last bits. The per-element helpers (``_func_skin_vertex`` ...) repeat the stages of
+    ``_func_lbs`` / ``_func_lbs_jacobian``; tests/test_lbs.py compares the two paths.
+    """
+    K = ti.static(body.num_joints)
+    B = ti.static(body.num_betas)
+    N = ti.static(body.num_vertices)
+    # 1. parameters, rest joints and local rotations
+    for i in range(ti.static(max(K, B + 1))):
+        if i < K:
+            th = ti.Vector([x[3 * i], x[3 * i + 1], x[3 * i + 2]], dt=ti.f32)
+            body.pose[i] = th
+            acc = body.joint_template[i]
+            for b in range(B):
+                acc += ti.cast(x[3 * K + b], ti.f32) * body.joint_shapedirs[b, i]
+            body.joints_rest[i] = acc
+            body.rot_local[i] = ti_rodrigues(th)
+        if i < B:
+            body.betas[i] = ti.cast(x[3 * K + i], ti.f32)
+        if i == B:
+            body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
+    # 2. kinematic chain, each joint walks its own root-to-joint path (no cross-thread order)
+    for j in range(K):
+        R = ti.Matrix.identity(ti.f32, 3)
+        P = ti.Vector([0.0, 0.0, 0.0])
+        for d in range(body.chain_len[j]):
+            c = body.chain[j, d]
+            if d == 0:
+                R = body.rot_local[c]
+                P = body.joints_rest[c]
+            else:
+                P = P + R @ (body.joints_rest[c] - body.joints_rest[body.parents[c]])
+                R = R @ body.rot_local[c]
+        t = body.trans[None]
+        body.rot_global[j] = R
+        body.joints[j] = P + t
+        off = P - R @ body.joints_rest[j] + t
+        body.transforms[j] = ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], off[0]],
+                                        [R[1, 0], R[1, 1], R[1, 2], off[1]],
+                                        [R[2, 0], R[2, 1], R[2, 2], off[2]],
+                                        [0.0, 0.0, 0.0, 1.0]])
+    # 3. skinned vertices; ∂P/∂β per beta; world axes per pose column
+    for i in range(ti.static(N + B + 3 * K if jacobian else N)):
+        if i < N:
+            _func_skin_vertex(body, i)
+        elif ti.static(jacobian):
+            if i < N + B:
+                _func_beta_chain(body, i - N)
+            else:
+                _func_column_axis(body, i - N - B)
+    # 4. normals and vertex Jacobians; posed joints w.r.t. θ
+    for i in range(ti.static(N + 3 * K * K if jacobian else N)):
+        if i < N:
+            _func_vertex_normal(body, i)
+            if ti.static(jacobian):
+                _func_vertex_jacobian(body, i)
+        elif ti.static(jacobian):
+            _func_joint_column(body, (i - N) // K, (i - N) % K)
 
 
 @fast_kernel
@@ -230,5 +418,6 @@ def params_from_vector(body, x) -> None:
 
 def pose_from_vector(body, x, jacobian: bool = False) -> None:
     """``params_from_vector``, ``lbs_forward`` and (``jacobian``) ``lbs_jacobian`` in one launch
-    (the body solvers' evaluation: each launch from Python costs tens of µs on a GPU)."""
+    of four device tasks (``ti_pose_from_vector``; the body solvers' evaluation: each launch from
+    Python costs tens of µs on a GPU, each task a few µs)."""
     _kernel_pose_from_vector(body, x, bool(jacobian))

@@ -180,3 +180,56 @@ def test_params_from_vector_unpacks_the_solver_layout(random_smpl):
     assert np.abs(st["pose"].reshape(-1) - x_np[:3 * K]).max() <= TOL_F32
     assert np.abs(st["betas"][:B] - x_np[3 * K:3 * K + B]).max() <= TOL_F32
     assert np.abs(st["trans"] - x_np[3 * K + B:]).max() <= TOL_F32
+
+
+# every field that params_from_vector, lbs_forward and lbs_jacobian write
+_FORWARD_FIELDS = ("pose", "betas", "trans", "joints_rest", "rot_local", "rot_global", "joints",
+                   "transforms", "v_shaped", "v_rest_posed", "vertices", "normals")
+_JACOBIAN_FIELDS = ("axis_world", "drot_local", "jac_joints_betas", "dtrans_dbeta", "jac_joints_pose",
+                    "jac_pose", "jac_betas")
+_BETA_FIELDS = ("betas", "jac_joints_betas", "dtrans_dbeta", "jac_betas")    # (1, ...) dummies when B = 0
+
+
+@pytest.mark.parametrize("which", ["random", "builtin", "single_joint", "no_betas"])
+def test_pose_from_vector_matches_the_separate_passes(which, request):
+    """The fused ``pose_from_vector`` (four device tasks) writes what ``params_from_vector`` +
+    ``lbs_forward`` (+ ``lbs_jacobian``) write, with and without the Jacobians; also for one
+    joint without pose blendshapes and for a model without betas."""
+    from tifusion.solvers.lbs import lbs_forward, lbs_jacobian, params_from_vector, pose_from_vector
+
+    if which == "random":
+        model = request.getfixturevalue("random_smpl")
+    elif which == "builtin":
+        model = request.getfixturevalue("builtin_smpl")
+    elif which == "single_joint":
+        model = SMPLModel(random_model(seed=9, n=50, parents=(-1,), b=2, influences=1, posedirs=False))
+    else:
+        model = SMPLModel(random_model(seed=10, n=60, parents=(-1, 0, 1), b=0, influences=2))
+    f = model.fields
+    K, B = model.num_joints, model.num_betas
+    rng = np.random.default_rng(31)
+    x_np = np.concatenate([rng.normal(0, 0.4, 3 * K), rng.normal(0, 1.0, B), rng.normal(0, 0.5, 3)])
+    x = ti.field(ti.f64, shape=len(x_np))
+    x.from_numpy(x_np)
+
+    def run(fn):
+        for name in _FORWARD_FIELDS + _JACOBIAN_FIELDS:   # a sentinel: unwritten fields show
+            getattr(f, name).fill(7.0)
+        fn()
+        return {name: getattr(f, name).to_numpy() for name in _FORWARD_FIELDS + _JACOBIAN_FIELDS}
+
+    for jacobian in (True, False):
+        def separate():
+            params_from_vector(f, x)
+            lbs_forward(f)
+            if jacobian:
+                lbs_jacobian(f)
+
+        ref = run(separate)
+        got = run(lambda: pose_from_vector(f, x, jacobian=jacobian))
+        for name in _FORWARD_FIELDS + (_JACOBIAN_FIELDS if jacobian else ()):
+            if B or name not in _BETA_FIELDS:                       # the pass wrote the field
+                assert np.all(got[name] != 7.0), name
+            np.testing.assert_allclose(got[name], ref[name], rtol=1e-6, atol=1e-7, err_msg=name)
+        for name in () if jacobian else _JACOBIAN_FIELDS:            # untouched without Jacobians
+            assert np.all(got[name] == 7.0), name
