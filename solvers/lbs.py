@@ -33,7 +33,6 @@ def _func_lbs(body: ti.template()):
     Top-level loops: called from a kernel's top level they run as its parallel tasks."""
     K = ti.static(body.num_joints)
     B = ti.static(body.num_betas)
-    S = ti.static(body.max_influences)
     # 1. rest joints J(β) and local rotations
     for j in range(K):
         acc = body.joint_template[j]
@@ -43,53 +42,13 @@ def _func_lbs(body: ti.template()):
         body.rot_local[j] = ti_rodrigues(body.pose[j])
     # 2. kinematic chain, each joint walks its own root-to-joint path (no cross-thread order)
     for j in range(K):
-        R = ti.Matrix.identity(ti.f32, 3)
-        P = ti.Vector([0.0, 0.0, 0.0])
-        for d in range(body.chain_len[j]):
-            c = body.chain[j, d]
-            if d == 0:
-                R = body.rot_local[c]
-                P = body.joints_rest[c]
-            else:
-                P = P + R @ (body.joints_rest[c] - body.joints_rest[body.parents[c]])
-                R = R @ body.rot_local[c]
-        t = body.trans[None]
-        body.rot_global[j] = R
-        body.joints[j] = P + t
-        off = P - R @ body.joints_rest[j] + t
-        body.transforms[j] = ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], off[0]],
-                                        [R[1, 0], R[1, 1], R[1, 2], off[1]],
-                                        [R[2, 0], R[2, 1], R[2, 2], off[2]],
-                                        [0.0, 0.0, 0.0, 1.0]])
+        _func_chain_joint(body, j)
     # 3. shape blend, pose blend, skinning
     for i in range(body.num_vertices):
-        v = body.v_template[i]
-        for b in range(B):
-            v += body.betas[b] * body.shapedirs[b, i]
-        body.v_shaped[i] = v
-        if ti.static(body.has_posedirs):
-            for j in range(1, K):
-                Rj = body.rot_local[j]
-                for r, c in ti.static(ti.ndrange(3, 3)):
-                    v += (Rj[r, c] - (1.0 if r == c else 0.0)) * body.posedirs[9 * (j - 1) + 3 * r + c, i]
-        body.v_rest_posed[i] = v
-        x = ti.Vector([0.0, 0.0, 0.0])
-        for s in range(S):
-            k = body.skin_joint[s, i]
-            if k >= 0:
-                G = body.transforms[k]
-                x += body.skin_weight[s, i] * (ti.Vector([G[0, 0] * v[0] + G[0, 1] * v[1] + G[0, 2] * v[2] + G[0, 3],
-                                                          G[1, 0] * v[0] + G[1, 1] * v[1] + G[1, 2] * v[2] + G[1, 3],
-                                                          G[2, 0] * v[0] + G[2, 1] * v[1] + G[2, 2] * v[2] + G[2, 3]]))
-        body.vertices[i] = x
+        _func_skin_vertex(body, i)
     # 4. normals of the posed mesh
     for i in range(body.num_vertices):
-        nrm = ti.Vector([0.0, 0.0, 0.0])
-        for q in range(body.vf_indptr[i], body.vf_indptr[i + 1]):
-            f = body.faces[body.vf_faces[q]]
-            a = body.vertices[f[0]]
-            nrm += (body.vertices[f[1]] - a).cross(body.vertices[f[2]] - a)
-        body.normals[i] = nrm / ti.max(nrm.norm(), 1e-20)
+        _func_vertex_normal(body, i)
 
 
 @ti.func
@@ -97,72 +56,18 @@ def _func_lbs_jacobian(body: ti.template()):
     """Jacobians of posed vertices and joints w.r.t. θ and β at the last forward pass's parameters."""
     K = ti.static(body.num_joints)
     B = ti.static(body.num_betas)
-    S = ti.static(body.max_influences)
     # 1. world axes and local rotation derivatives per pose column
     for q in range(3 * K):
-        j = q // 3
-        c = q % 3
-        e = ti.Vector([ti.cast(c == 0, ti.f32), ti.cast(c == 1, ti.f32), ti.cast(c == 2, ti.f32)])
-        w_local = ti_so3_left_jacobian(body.pose[j]) @ e
-        Rp = ti.Matrix.identity(ti.f32, 3)
-        p = body.parents[j]
-        if p >= 0:
-            Rp = body.rot_global[p]
-        body.axis_world[q] = Rp @ w_local
-        body.drot_local[q] = ti_skew(w_local) @ body.rot_local[j]
+        _func_column_axis(body, q)
     # 2. ∂P_k/∂β_b down the tree (one thread per b, parents before children), then ∂t_k/∂β_b
     for b in range(B):
-        for j in range(K):
-            p = body.parents[j]
-            d = body.joint_shapedirs[b, j]
-            if p >= 0:
-                d = body.rot_global[p] @ (body.joint_shapedirs[b, j] - body.joint_shapedirs[b, p]) \
-                    + body.jac_joints_betas[b, p]
-            body.jac_joints_betas[b, j] = d
-            body.dtrans_dbeta[b, j] = d - body.rot_global[j] @ body.joint_shapedirs[b, j]
+        _func_beta_chain(body, b)
     # 3. posed joints w.r.t. θ: joint k moves with every strict ancestor j
     for q, k in ti.ndrange(3 * K, K):
-        j = q // 3
-        val = ti.Vector([0.0, 0.0, 0.0])
-        for d in range(body.chain_len[k] - 1):
-            if body.chain[k, d] == j:
-                val = body.axis_world[q].cross(body.joints[k] - body.joints[j])
-        body.jac_joints_pose[q, k] = val
+        _func_joint_column(body, q, k)
     # 4. vertices
     for i in range(body.num_vertices):
-        for q in range(3 * K):
-            body.jac_pose[q, i] = ti.Vector([0.0, 0.0, 0.0])
-        t = body.trans[None]
-        vb = body.v_rest_posed[i]
-        Rb = ti.Matrix.zero(ti.f32, 3, 3)
-        for s in range(S):
-            k = body.skin_joint[s, i]
-            if k >= 0:
-                w = body.skin_weight[s, i]
-                Rk = body.rot_global[k]
-                G = body.transforms[k]
-                u = Rk @ vb + ti.Vector([G[0, 3], G[1, 3], G[2, 3]]) - t
-                Rb += w * Rk
-                for d in range(body.chain_len[k]):
-                    j = body.chain[k, d]
-                    rel = w * (u - (body.joints[j] - t))
-                    for c in ti.static(range(3)):
-                        body.jac_pose[3 * j + c, i] += body.axis_world[3 * j + c].cross(rel)
-        if ti.static(body.has_posedirs):
-            for j in range(1, K):
-                for c in ti.static(range(3)):
-                    dR = body.drot_local[3 * j + c]
-                    dv = ti.Vector([0.0, 0.0, 0.0])
-                    for r, cc in ti.static(ti.ndrange(3, 3)):
-                        dv += dR[r, cc] * body.posedirs[9 * (j - 1) + 3 * r + cc, i]
-                    body.jac_pose[3 * j + c, i] += Rb @ dv
-        for b in range(B):
-            acc = Rb @ body.shapedirs[b, i]
-            for s in range(S):
-                k = body.skin_joint[s, i]
-                if k >= 0:
-                    acc += body.skin_weight[s, i] * body.dtrans_dbeta[b, k]
-            body.jac_betas[b, i] = acc
+        _func_vertex_jacobian(body, i)
 
 
 @fast_kernel
@@ -204,6 +109,30 @@ def _func_params_from_vector(body: ti.template(), x: ti.template()):
 @ti.kernel
 def _kernel_params_from_vector(body: ti.template(), x: ti.template()):
     _func_params_from_vector(body, x)
+
+
+@ti.func
+def _func_chain_joint(body: ti.template(), j):
+    """Joint j of the kinematic chain: its own root-to-joint walk (no cross-thread order), the
+    world rotation, posed joint and 4×4 transform."""
+    R = ti.Matrix.identity(ti.f32, 3)
+    P = ti.Vector([0.0, 0.0, 0.0])
+    for d in range(body.chain_len[j]):
+        c = body.chain[j, d]
+        if d == 0:
+            R = body.rot_local[c]
+            P = body.joints_rest[c]
+        else:
+            P = P + R @ (body.joints_rest[c] - body.joints_rest[body.parents[c]])
+            R = R @ body.rot_local[c]
+    t = body.trans[None]
+    body.rot_global[j] = R
+    body.joints[j] = P + t
+    off = P - R @ body.joints_rest[j] + t
+    body.transforms[j] = ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], off[0]],
+                                    [R[1, 0], R[1, 1], R[1, 2], off[1]],
+                                    [R[2, 0], R[2, 1], R[2, 2], off[2]],
+                                    [0.0, 0.0, 0.0, 1.0]])
 
 
 @ti.func
@@ -345,8 +274,8 @@ def ti_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.temp
     The world axes are computed from the stored world rotations (task 3), not inside the chain
     walk of task 2: any further use of the walk's running rotation changes how LLVM groups and
     fuses its sums under fast math, and the chain's outputs then differ from ``lbs_forward``'s
-    in the last bits. The per-element helpers (``_func_skin_vertex`` ...) repeat the stages of
-    ``_func_lbs`` / ``_func_lbs_jacobian``; tests/test_lbs.py compares the two paths.
+    in the last bits. Both paths run the same per-element helpers (``_func_chain_joint``,
+    ``_func_skin_vertex`` ...); tests/test_lbs.py compares them.
     """
     K = ti.static(body.num_joints)
     B = ti.static(body.num_betas)
@@ -367,24 +296,7 @@ def ti_pose_from_vector(body: ti.template(), x: ti.template(), jacobian: ti.temp
             body.trans[None] = ti.Vector([x[3 * K + B], x[3 * K + B + 1], x[3 * K + B + 2]], dt=ti.f32)
     # 2. kinematic chain, each joint walks its own root-to-joint path (no cross-thread order)
     for j in range(K):
-        R = ti.Matrix.identity(ti.f32, 3)
-        P = ti.Vector([0.0, 0.0, 0.0])
-        for d in range(body.chain_len[j]):
-            c = body.chain[j, d]
-            if d == 0:
-                R = body.rot_local[c]
-                P = body.joints_rest[c]
-            else:
-                P = P + R @ (body.joints_rest[c] - body.joints_rest[body.parents[c]])
-                R = R @ body.rot_local[c]
-        t = body.trans[None]
-        body.rot_global[j] = R
-        body.joints[j] = P + t
-        off = P - R @ body.joints_rest[j] + t
-        body.transforms[j] = ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], off[0]],
-                                        [R[1, 0], R[1, 1], R[1, 2], off[1]],
-                                        [R[2, 0], R[2, 1], R[2, 2], off[2]],
-                                        [0.0, 0.0, 0.0, 1.0]])
+        _func_chain_joint(body, j)
     # 3. skinned vertices; ∂P/∂β per beta; world axes per pose column
     for i in range(ti.static(N + B + 3 * K if jacobian else N)):
         if i < N:
