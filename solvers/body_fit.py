@@ -497,6 +497,8 @@ class BodyFitter:
         #: the last ``prepare`` left its statistics on the device unread (``track`` on a GPU
         #: reads them with its result).
         self._stats_pending = False
+        #: (previous x, frame, seen) of a ``track_launch`` waiting for its ``track_result``.
+        self._track_pending = None
         self._lane_v = ti.Vector.field(4, ti.f64, shape=_LANES)
         #: (25,) vec3 f32 observed keypoints (u, v pixels, confidence).
         self.kp_obs = ti.Vector.field(3, ti.f32, shape=25)
@@ -1148,7 +1150,22 @@ class BodyFitter:
         ``w_keypoints_fine``. ``before``: x of the frame before ``previous`` (None: none), for the
         constant-velocity start of ``predict``. ``residual`` is the objective at ``sigma_end``
         (comparable with ``fit``'s). Raises ValueError as ``prepare`` does (no person in the
-        frame), or on a malformed ``previous`` / ``before``."""
+        frame), or on a malformed ``previous`` / ``before``.
+
+        ``track_launch`` then ``track_result``: the same, with the host free between the two (the
+        launches queued, nothing read until ``track_result``)."""
+        self.track_launch(frame, previous, keypoints=keypoints, use_mask=use_mask, iterations=iterations,
+                          before=before)
+        return self.track_result()
+
+    def track_launch(self, frame, previous, keypoints=None, use_mask=None, iterations=None, before=None) -> None:
+        """``track``'s launches (its one upload included), reading nothing where the LM runs as
+        one launch an iteration (``fused``; else the point statistics are read here). The result
+        waits on the device for ``track_result``; other work may be queued in between, as long
+        as it leaves the body's fields, the frame's depth, vertex and foreground maps and this
+        fitter's fields alone. Raises what ``track`` raises before its launches (a malformed
+        ``previous`` / ``before``; without ``fused``, too few person points)."""
+        self._track_pending = None
         o = self.options
         x0 = np.asarray(previous, np.float64).reshape(-1)
         for name, v in (("previous", x0), ("before", before)):
@@ -1157,7 +1174,7 @@ class BodyFitter:
         x0 = self.predict(x0, before)
         n = int(o.track_iterations if iterations is None else iterations)
         kp = self._keypoint_array(keypoints)
-        K, B = self.K, self.B
+        K = self.K
         mean = self._temporal_target(x0)
         # one upload (x0, active, the temporal rows' target, keypoints), then launches only
         # until the one read of the result
@@ -1186,12 +1203,28 @@ class BodyFitter:
             raise
         finally:
             self._w_rot = o.w_small_rotation
+        self._track_pending = (np.asarray(previous, np.float64).reshape(-1).copy(), frame, seen)
+
+    @property
+    def track_pending(self) -> bool:
+        """A ``track_launch`` waits for its ``track_result``."""
+        return self._track_pending is not None
+
+    def track_result(self) -> BodyFitResult:
+        """The last ``track_launch``'s result (one host read); ValueError (too few person points:
+        the body fields back at ``previous``) as ``track``. RuntimeError without a launch."""
+        pending = self._track_pending
+        if pending is None:
+            raise RuntimeError("BodyFitter.track_result: no track_launch is waiting for its result")
+        self._track_pending = None
+        previous, frame, seen = pending
+        K, B = self.K, self.B
         out = self.packed.to_numpy()
         if self._stats_pending:
             try:
                 self._take_stats(out[self.U + 3: self.U + 9], frame)
             except ValueError:                    # no person: the body fields back at `previous`
-                self.x_cur.from_numpy(np.asarray(previous, np.float64).reshape(-1))
+                self.x_cur.from_numpy(previous)
                 pose_from_vector(self.body, self.x_cur)
                 raise
         x, e = out[: self.U].copy(), float(out[self.U])

@@ -103,10 +103,12 @@ def test_body_is_fitted_again_after_the_person_leaves(body, tmp_path, caplog):
 
 def test_growth_read_deferred_past_the_body(body, tmp_path):
     """With the node and edge scans (CUDA's default, forced here) the engine leaves each growth
-    call's result unread while the body is tracked (the device samples nodes while the host
-    queues the body's work) and reads it after the body's read: each frame's dict then holds the
-    graph's counts, and the edges and the grown rows' surfel nodes are those of cKDTree. (That a
-    deferred growth call gives the reading call's graph: ``test_node_scan_matches_the_index``.)"""
+    call's result unread while the body's result is read (the device samples nodes while the host
+    goes on) and reads it after: each frame's dict then holds the graph's counts, and the edges
+    and the grown rows' surfel nodes are those of cKDTree. (That a deferred growth call gives the
+    reading call's graph: ``test_node_scan_matches_the_index``.) The body's tracking is launched
+    inside the engine's frame, before its read after fusion, and read after the engine's frame:
+    each frame's body is the one ``track`` gives on that frame from the same start."""
     seq_path = tmp_path / "seq"
     generate(seq_path, SynthOptions(frames=4, width=160, height=120, motion="wave", seed=5), model=body,
              progress=False)
@@ -117,9 +119,19 @@ def test_growth_read_deferred_past_the_body(body, tmp_path):
         r.process(frames[0])                              # builds the engine and the body solvers
         b = r.engine.builder
         b.node_scan = b.edge_scan = True
-        seen = []
-        track = r._fitter.track
-        r._fitter.track = lambda *a, **k: seen.append(b.pending) or track(*a, **k)
+        fitter, engine = r._fitter, r.engine
+        seen, launches, reads = [], [], []
+        launch, result, track = fitter.track_launch, fitter.track_result, fitter.track
+        read_after_fusion = engine._read_after_fusion
+
+        def track_launch(*a, **k):
+            launches.append((a[1].copy(), None if k["before"] is None else k["before"].copy()))
+            return launch(*a, **k)
+
+        fitter.track_launch = track_launch
+        fitter.track_result = lambda: seen.append(b.pending) or result()
+        fitter.track = lambda *a, **k: pytest.fail("the body tracked after the engine's frame")
+        engine._read_after_fusion = lambda: reads.append(len(launches)) or read_after_fusion()
         grew = []
         for f in frames[1:]:
             info = r.process(f)
@@ -127,7 +139,20 @@ def test_growth_read_deferred_past_the_body(body, tmp_path):
             g = r.engine.graph
             assert (info["nodes"], info["dropped_nodes"]) == (g.node_count(), int(g.dropped[None]))
             grew.append(info.get("append_count", 0) > 0)
-        assert any(grew) and seen == grew           # pending while the body was tracked, where it grew
+            assert info["body_status"] == "tracked" and 0.0 < info["body_launch"] <= info["body"]
+            # launched before the engine's read after fusion; the same start tracked again after
+            # the frame: the same body
+            assert reads[-1] == len(launches) == len(reads)
+            x0, before = launches[-1]
+            fitter.track_launch, fitter.track_result = launch, result
+            again = track(r.engine.frame, x0, keypoints=getattr(f, "keypoints", None), before=before)
+            fitter.track_launch = track_launch
+            fitter.track_result = lambda: seen.append(b.pending) or result()
+            rec = r.body_records[-1]
+            np.testing.assert_allclose(again.pose, rec["pose"], rtol=0, atol=1e-6)
+            np.testing.assert_allclose(again.trans, rec["trans"], rtol=0, atol=1e-6)
+        assert len(launches) == len(frames) - 1
+        assert any(grew) and seen == grew           # pending while the body was read, where it grew
         d, g = r.surfels.to_numpy(), r.engine.graph.to_numpy()
         check_edges(g, b.options.max_edge_length)
         rows = np.arange(info["append_start"], info["append_start"] + info["append_count"])

@@ -123,6 +123,7 @@ class Reconstructor:
         self.engine = SurfelFusion(self.config, intrinsics, profile=profile, solver_extra_rows=extra[0],
                                    solver_extra_pairs=extra[1])
         self._coupling = None
+        self._early = None          # (host ms, error) of the body's launches inside the engine's frame
         self._fit_options = fit_options
         self._refine_options = refine_options
         self._binding_options = binding_options
@@ -356,6 +357,11 @@ class Reconstructor:
             try:
                 if mode == "joint":
                     res = self._joint_result()
+                elif self._early is not None:         # launched inside the engine's frame
+                    err = self._early[1]
+                    if err is not None:
+                        raise err
+                    res = self._fitter.track_result()
                 else:
                     res = self._fitter.track(self.engine.frame, self._x(self.body_params), keypoints=kp,
                                              before=self._x_before)
@@ -429,7 +435,9 @@ class Reconstructor:
 
     def process(self, frame) -> dict:
         """Advance one frame (a ``tifusion.io.Frame``); the engine's dict plus ``body`` (ms) and
-        ``body_status``."""
+        ``body_status``; when the body's tracking was queued inside the engine's frame (below),
+        ``body_launch``: the host ms of those launches, counted in ``body`` and also inside the
+        engine's ``total``."""
         if getattr(self, "_released", False):
             raise RuntimeError("Reconstructor.process: this reconstructor was released (release())")
         if self.use_body and self._fitter is None:
@@ -454,7 +462,18 @@ class Reconstructor:
                             keypoints=getattr(frame, "keypoints", None))
         # With the body, the engine leaves its graph growth's result unread (finish=False): the
         # host queues the body's work while the device samples nodes, and reads it afterwards.
-        info = self.engine.process(frame, finish=not self.use_body)
+        # Tracked alone ("track" modes), the body needs neither the warp solve nor fusion: its
+        # launches are queued before the engine's read after fusion (``before_read``), while
+        # the device solves, and its result is read after the engine's frame. Not with the
+        # engine's synced stage timings (``profile``), which time the body apart.
+        self._early = None
+        early = None
+        if (self.use_body and self._coupling is None and self.body_params is not None
+                and self.body_mode in ("track", "track+refine") and not self.engine.profile
+                and not (self.body_records and self.body_records[-1]["status"] == STATUS_SKIPPED)):
+            def early():
+                self._launch_track(frame)
+        info = self.engine.process(frame, finish=not self.use_body, before_read=early)
         try:
             if self._coupling is not None:
                 self._coupling.restore_fitter()
@@ -463,6 +482,19 @@ class Reconstructor:
             return self._process_body(frame, info)
         finally:
             self.engine.finish_frame()
+
+    def _launch_track(self, frame) -> None:
+        """The body's tracking launches for ``frame`` (``BodyFitter.track_launch``), queued
+        inside the engine's frame; ``_early`` keeps (host ms, the ValueError it raised or None)
+        for ``_track_body``."""
+        t0 = time.perf_counter()
+        err = None
+        try:
+            self._fitter.track_launch(self.engine.frame, self._x(self.body_params),
+                                      keypoints=getattr(frame, "keypoints", None), before=self._x_before)
+        except ValueError as exc:
+            err = exc
+        self._early = (1e3 * (time.perf_counter() - t0), err)
 
     def _process_body(self, frame, info) -> dict:
         """``process``'s body part, after the engine's frame."""
@@ -490,6 +522,9 @@ class Reconstructor:
                 self._binder.classify_and_bind(int(info["append_start"]), int(info["append_count"]))
             self._lap(info, "body_bind")
         ms = 1e3 * (time.perf_counter() - t0)
+        if self._early is not None:               # (its launches ran inside the engine's frame)
+            info["body_launch"] = self._early[0]
+            ms += self._early[0]
         info["body"] = ms
         info["body_status"] = status
         self._record(frame, status, ms)

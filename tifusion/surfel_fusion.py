@@ -387,7 +387,7 @@ class SurfelFusion:
         warp_counted(s.ref_pos_conf, s.ref_normal_radius, s.node_ids, s.node_weights, g.dq,
                      s.live_pos_conf, s.live_normal_radius, s.count, g.ref_pos, g.live_pos, g.count)
 
-    def process(self, frame, finish: bool = True) -> dict:
+    def process(self, frame, finish: bool = True, before_read=None) -> dict:
         """Advance one frame; returns a dict of per-stage milliseconds and counts.
 
         A frame with too little foreground (``pipeline.min_foreground_fraction``) leaves the
@@ -398,6 +398,12 @@ class SurfelFusion:
         host goes on while the device samples; ``nodes`` and ``dropped_nodes`` of the dict are then
         None until ``finish_frame()`` (which the caller must call; any later engine call that
         needs them calls it too) fills them in the same dict.
+
+        ``before_read``: a callable (no arguments) run once the frame's warp solve and fusion are
+        queued, before the frame's read after fusion waits for them — a caller's launches that
+        need neither (``Reconstructor`` queues the body's tracking there, so the host makes them
+        while the device solves). Not called on the first frame or a skipped frame. It should
+        not raise: an exception propagates out of ``process`` with the frame half done.
         """
         from tifusion.solvers.preprocess import preprocess
 
@@ -458,6 +464,8 @@ class SurfelFusion:
             sync()
             tm["fusion"] = time.perf_counter() - t3
             t4 = time.perf_counter()
+            if before_read is not None:
+                before_read()
             pk = self._read_after_fusion()                                # one host read
             start, count = int(pk[_PACK_APPEND_START]), int(pk[_PACK_APPEND_COUNT])
             counts = [int(pk[_PACK_SURFELS]), int(pk[_PACK_NODES]), int(pk[_PACK_DROPPED_SURFELS]),
