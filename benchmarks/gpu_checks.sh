@@ -87,6 +87,13 @@ TIFUSION_NODE_SCAN=0 TIFUSION_EDGE_SCAN=0 timeout $(lim 200) python3 benchmarks/
 grep -v -E "$F" "$OUT/bench_pipeline_scans0.txt" | tail -26
 fi
 
+if want early0; then
+step "the same with the body tracked after the engine's frame (TIFUSION_BODY_EARLY=0: the earlier body launch's baseline; kernels cached)"
+TIFUSION_BODY_EARLY=0 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
+  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_early0.json" > "$OUT/bench_pipeline_early0.txt" 2>&1
+grep -v -E "$F" "$OUT/bench_pipeline_early0.txt" | tail -26
+fi
+
 if want trace; then
 step "the device's timeline without the kernel profiler (CUPTI through PyTorch's profiler; kernels cached)"
 timeout $(lim 150) python3 benchmarks/trace_device.py --seq "$SEQ" --frames 12 --top 30 > "$OUT/trace_device.txt" 2>&1

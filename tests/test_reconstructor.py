@@ -110,7 +110,7 @@ def test_growth_read_deferred_past_the_body(body, tmp_path):
     inside the engine's frame, before its read after fusion, and read after the engine's frame:
     each frame's body is the one ``track`` gives on that frame from the same start."""
     seq_path = tmp_path / "seq"
-    generate(seq_path, SynthOptions(frames=4, width=160, height=120, motion="wave", seed=5), model=body,
+    generate(seq_path, SynthOptions(frames=5, width=160, height=120, motion="wave", seed=5), model=body,
              progress=False)
     seq = open_sequence(seq_path)
     r = Reconstructor(Config(), body, seq.intrinsics, fit_options=FAST_FIT)
@@ -133,7 +133,7 @@ def test_growth_read_deferred_past_the_body(body, tmp_path):
         fitter.track = lambda *a, **k: pytest.fail("the body tracked after the engine's frame")
         engine._read_after_fusion = lambda: reads.append(len(launches)) or read_after_fusion()
         grew = []
-        for f in frames[1:]:
+        for f in frames[1:-1]:
             info = r.process(f)
             assert not b.pending and r.engine._pending_out is None
             g = r.engine.graph
@@ -151,6 +151,16 @@ def test_growth_read_deferred_past_the_body(body, tmp_path):
             rec = r.body_records[-1]
             np.testing.assert_allclose(again.pose, rec["pose"], rtol=0, atol=1e-6)
             np.testing.assert_allclose(again.trans, rec["trans"], rtol=0, atol=1e-6)
+        # TIFUSION_BODY_EARLY=0 (``early_body``): the body tracked after the engine's frame
+        r.early_body = False
+        late = []
+        fitter.track = lambda *a, **k: late.append(1) or track(*a, **k)
+        info = r.process(frames[-1])
+        assert late == [1] and "body_launch" not in info and info["body_status"] == "tracked"
+        assert reads[-1] == len(launches) - 1       # the engine's read came before the launch
+        assert (info["nodes"], info["dropped_nodes"]) == (r.engine.graph.node_count(),
+                                                         int(r.engine.graph.dropped[None]))
+        grew.append(info.get("append_count", 0) > 0)
         assert len(launches) == len(frames) - 1
         assert any(grew) and seen == grew           # pending while the body was read, where it grew
         d, g = r.surfels.to_numpy(), r.engine.graph.to_numpy()

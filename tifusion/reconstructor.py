@@ -41,6 +41,7 @@ of ``body.npz``.
 """
 
 import logging
+import os
 import time
 
 import numpy as np
@@ -124,6 +125,10 @@ class Reconstructor:
                                    solver_extra_pairs=extra[1])
         self._coupling = None
         self._early = None          # (host ms, error) of the body's launches inside the engine's frame
+        #: the track modes launch the body's tracking inside the engine's frame (``process``);
+        #: False: after it, as the synced stage timings do (``TIFUSION_BODY_EARLY=0``, read here:
+        #: a benchmark's baseline).
+        self.early_body = os.environ.get("TIFUSION_BODY_EARLY", "1") != "0"
         self._fit_options = fit_options
         self._refine_options = refine_options
         self._binding_options = binding_options
@@ -469,7 +474,7 @@ class Reconstructor:
         self._early = None
         early = None
         if (self.use_body and self._coupling is None and self.body_params is not None
-                and self.body_mode in ("track", "track+refine") and not self.engine.profile
+                and self.body_mode in ("track", "track+refine") and self.early_body and not self.engine.profile
                 and not (self.body_records and self.body_records[-1]["status"] == STATUS_SKIPPED)):
             def early():
                 self._launch_track(frame)
