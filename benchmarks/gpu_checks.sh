@@ -80,18 +80,24 @@ grep -v -E "$F" "$OUT/bench_pipeline_baseline.txt" | tail -16
 fi
 fi
 
+# variant NAME LIMIT_S TAIL ENV...: the full-system benchmark again with the environment ENV (a
+# switch's baseline), into $OUT/bench_pipeline_NAME.{json,txt}; its last TAIL lines printed
+variant() {
+  local name=$1 l=$2 tail_n=$3
+  shift 3
+  env "$@" timeout $(lim "$l") python3 benchmarks/bench_pipeline.py --arch cuda --seq "$SEQ" --frames 40 \
+    --json "$OUT/bench_pipeline_$name.json" > "$OUT/bench_pipeline_$name.txt" 2>&1
+  grep -v -E "$F" "$OUT/bench_pipeline_$name.txt" | tail -"$tail_n"
+}
+
 if want scans0; then
 step "the same with the node queries and edges by the index and the ring search (TIFUSION_NODE_SCAN=0 TIFUSION_EDGE_SCAN=0: the growth read waits again; the scans' baseline)"
-TIFUSION_NODE_SCAN=0 TIFUSION_EDGE_SCAN=0 timeout $(lim 200) python3 benchmarks/bench_pipeline.py --arch cuda \
-  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_scans0.json" > "$OUT/bench_pipeline_scans0.txt" 2>&1
-grep -v -E "$F" "$OUT/bench_pipeline_scans0.txt" | tail -26
+variant scans0 200 26 TIFUSION_NODE_SCAN=0 TIFUSION_EDGE_SCAN=0
 fi
 
 if want early0; then
 step "the same with the body tracked after the engine's frame (TIFUSION_BODY_EARLY=0: the earlier body launch's baseline; kernels cached)"
-TIFUSION_BODY_EARLY=0 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
-  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_early0.json" > "$OUT/bench_pipeline_early0.txt" 2>&1
-grep -v -E "$F" "$OUT/bench_pipeline_early0.txt" | tail -26
+variant early0 150 26 TIFUSION_BODY_EARLY=0
 fi
 
 if want trace; then
@@ -102,16 +108,12 @@ fi
 
 if want unfused; then
 step "the same with the body's LM iteration as ten launches (TIFUSION_BODY_FUSED=0, the baseline)"
-TIFUSION_BODY_FUSED=0 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
-  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_unfused.json" > "$OUT/bench_pipeline_unfused.txt" 2>&1
-grep -v -E "$F" "$OUT/bench_pipeline_unfused.txt" | tail -14
+variant unfused 150 14 TIFUSION_BODY_FUSED=0
 fi
 
 if want shared; then
 step "the same with the one-block Cholesky in global memory (TIFUSION_SHARED_CHOLESKY=0, the baseline)"
-TIFUSION_SHARED_CHOLESKY=0 timeout $(lim 150) python3 benchmarks/bench_pipeline.py --arch cuda \
-  --seq "$SEQ" --frames 40 --json "$OUT/bench_pipeline_shared.json" > "$OUT/bench_pipeline_shared.txt" 2>&1
-grep -v -E "$F" "$OUT/bench_pipeline_shared.txt" | tail -14
+variant shared 150 14 TIFUSION_SHARED_CHOLESKY=0
 fi
 
 if want memory; then
