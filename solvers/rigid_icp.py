@@ -326,6 +326,20 @@ TWINS_F64 = [
 
 
 @ti.func
+def _func_split_rt(T):
+    """(R 3×3, t 3) of a 4×4 rigid transform [R t; 0 1]."""
+    return (ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]], [T[2, 0], T[2, 1], T[2, 2]]]),
+            ti.Vector([T[0, 3], T[1, 3], T[2, 3]]))
+
+
+@ti.func
+def _func_rt_matrix(R, t):
+    """The 4×4 [R t; 0 1] of R (3×3) and t (3)."""
+    return ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], t[0]], [R[1, 0], R[1, 1], R[1, 2], t[1]],
+                      [R[2, 0], R[2, 1], R[2, 2], t[2]], [0.0, 0.0, 0.0, 1.0]])
+
+
+@ti.func
 def _func_xyz(v):
     """The first three components of a 3- or 4-float record."""
     return ti.Vector([v[0], v[1], v[2]])
@@ -473,15 +487,10 @@ class RigidICP:
         for lane in range(LANES):
             acc = ti.Vector.zero(ti.f64, N_ACC)
             if it == 0 or self.active[None] != 0:
-                T0 = self.initial[None]
-                R = ti.Matrix([[T0[0, 0], T0[0, 1], T0[0, 2]], [T0[1, 0], T0[1, 1], T0[1, 2]],
-                               [T0[2, 0], T0[2, 1], T0[2, 2]]])
-                t = ti.Vector([T0[0, 3], T0[1, 3], T0[2, 3]])
+                R, t = _func_split_rt(self.initial[None])
                 if it != 0:
                     T = self.transform[None]
-                    R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]],
-                                   [T[2, 0], T[2, 1], T[2, 2]]])
-                    t = ti.Vector([T[0, 3], T[1, 3], T[2, 3]])
+                    R, t = _func_split_rt(T)
                 n_live = _func_live_count(pos, nrm, count_field, count_arg, use_field)
                 i = lane
                 while i < n_live:
@@ -557,9 +566,7 @@ class RigidICP:
                     self.active[None] = 0
                 else:
                     T = self.transform[None]
-                    R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]],
-                                   [T[2, 0], T[2, 1], T[2, 2]]])
-                    t = ti.Vector([T[0, 3], T[1, 3], T[2, 3]])
+                    R, t = _func_split_rt(T)
                     R2, t2 = ti_se3_left_update(R, t, ti.cast(x, ti.f32))
                     self.transform[None] = ti.Matrix([[R2[0, 0], R2[0, 1], R2[0, 2], t2[0]],
                                                       [R2[1, 0], R2[1, 1], R2[1, 2], t2[1]],
@@ -584,8 +591,7 @@ class RigidICP:
                       only_fg: ti.i32):
         """out_pixel[i] = partner pixel i·W + j of surfel i under the current transform, or −1."""
         T = self.transform[None]
-        R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]], [T[2, 0], T[2, 1], T[2, 2]]])
-        t = ti.Vector([T[0, 3], T[1, 3], T[2, 3]])
+        R, t = _func_split_rt(T)
         n_live = _func_live_count(pos, nrm, count_field, count_arg, use_field)
         for i in range(out_pixel.shape[0]):
             pix = -1
@@ -606,21 +612,17 @@ class RigidICP:
         for i in range(ti.static(min(pos.shape[0], nrm.shape[0]))):
             if i < n_live:
                 T = self.transform[None]
-                R = ti.Matrix([[T[0, 0], T[0, 1], T[0, 2]], [T[1, 0], T[1, 1], T[1, 2]],
-                               [T[2, 0], T[2, 1], T[2, 2]]])
-                t = ti.Vector([T[0, 3], T[1, 3], T[2, 3]])
+                R, t = _func_split_rt(T)
                 _func_store_xyz(pos, i, R @ _func_xyz(pos[i]) + t)
                 _func_store_xyz(nrm, i, R @ _func_xyz(nrm[i]))
 
     @ti.kernel
     def _kernel_set_initial(self, R: ti.types.matrix(3, 3, ti.f32), t: ti.types.vector(3, ti.f32)):
-        self.initial[None] = ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], t[0]], [R[1, 0], R[1, 1], R[1, 2], t[1]],
-                                        [R[2, 0], R[2, 1], R[2, 2], t[2]], [0.0, 0.0, 0.0, 1.0]])
+        self.initial[None] = _func_rt_matrix(R, t)
 
     @ti.kernel
     def _kernel_set_transform(self, R: ti.types.matrix(3, 3, ti.f32), t: ti.types.vector(3, ti.f32)):
-        self.transform[None] = ti.Matrix([[R[0, 0], R[0, 1], R[0, 2], t[0]], [R[1, 0], R[1, 1], R[1, 2], t[1]],
-                                          [R[2, 0], R[2, 1], R[2, 2], t[2]], [0.0, 0.0, 0.0, 1.0]])
+        self.transform[None] = _func_rt_matrix(R, t)
 
     # ------------------------------------------------------------------------ Python entry points
 
